@@ -1,0 +1,4 @@
+"""Autopilot and ground-station links: PX4 simulator MAVLink API, ArduPilot SITL JSON, monitoring.
+
+The links convert units and frames at the edge; the plant never imports this package.
+"""
