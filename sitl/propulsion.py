@@ -16,10 +16,16 @@ advance ratio and air density frozen over the step.
 Arrays shared with the kernel:
 - drive_state[n_rotors, DRIVE_STATE_SIZE]: column 0 is the rotor speed (rad/s, >= 0).
 - battery_state[BATTERY_STATE_SIZE]
-- out[n_rotors + OUT_EXTRA]: out[:n] mean rotor acceleration (rad/s^2); out[n] bus voltage (V);
-  out[n + 1] battery current (A); out[n + 2 + i] DC current of ESC i is not here but in esc_current.
+- out[2 n_rotors + 4]: out[:n] mean rotor acceleration (rad/s^2); out[n] battery terminal voltage
+  (V); out[n + 1] battery current (A); out[n + 2] SOC; out[n + 3] consumed charge (mAh);
+  out[n + 4 : 2 n + 4] DC current drawn by each ESC (A).
+
+The battery and the electrical levels (averaged, switching) are added by the electrical plant; until
+then the battery outputs are NaN.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -31,26 +37,60 @@ BATTERY_STATE_SIZE = 1
 FO_SLOPE, FO_OFFSET, FO_TAU, DRIVE_PARAM_SIZE = 0, 1, 2, 3
 
 
-def build_drive_params(airframe) -> np.ndarray:
-    """Per-rotor parameter rows for the kernel, from the airframe's [propulsion] section."""
+@dataclass(frozen=True)
+class PropulsionModel:
+    """The drive chain of one airframe at one fidelity level, as arrays for the kernel."""
+
+    level: int
+    drive_params: np.ndarray
+    battery_params: np.ndarray
+    table: np.ndarray
+    n_rotors: int
+
+
+def build_propulsion(airframe, fidelity: str | None = None) -> PropulsionModel:
+    """Pack the airframe's propulsion data for a level (the airframe's own when fidelity is None)."""
+    name = fidelity or airframe.fidelity
+    if name not in LEVELS:
+        raise ValueError(f"unknown fidelity {name!r}; expected one of {sorted(LEVELS)}")
     pro = airframe.section("propulsion")
     n = len(airframe.rotors)
     params = np.zeros((n, DRIVE_PARAM_SIZE))
-    if pro["fidelity"] == "first_order":
+    if name == "first_order":
+        missing = [k for k in ("throttle_to_speed_slope_rad_s", "throttle_to_speed_offset_rad_s", "time_constant_s")
+                   if pro.get(k) is None]
+        if missing:
+            raise ValueError(f"{airframe.path}: fidelity 'first_order' needs propulsion.{', propulsion.'.join(missing)}")
         params[:, FO_SLOPE] = pro["throttle_to_speed_slope_rad_s"]
         params[:, FO_OFFSET] = pro["throttle_to_speed_offset_rad_s"]
         params[:, FO_TAU] = pro["time_constant_s"]
-    return params
+    return PropulsionModel(LEVELS[name], params, np.zeros(1), np.zeros((1, 1)), n)
 
 
-def steady_throttle(airframe, rotor_speed_rad_s: np.ndarray) -> np.ndarray:
+def initial_drive_state(model: PropulsionModel) -> np.ndarray:
+    return np.zeros((model.n_rotors, DRIVE_STATE_SIZE))
+
+
+def initial_battery_state(model: PropulsionModel) -> np.ndarray:
+    return np.zeros(BATTERY_STATE_SIZE)
+
+
+def battery_readout(model: PropulsionModel, battery_state: np.ndarray) -> np.ndarray:
+    """(terminal voltage V, current A, SOC, consumed mAh) at rest, before the first step."""
+    return np.array([np.nan, 0.0, np.nan, 0.0])
+
+
+def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_torque_nm) -> np.ndarray:
     """Throttle that holds each rotor at the given speed in steady state (inverse of eq. 1.17)."""
-    pro = airframe.section("propulsion")
-    return (np.asarray(rotor_speed_rad_s) - pro["throttle_to_speed_offset_rad_s"]) / pro["throttle_to_speed_slope_rad_s"]
+    w = np.asarray(rotor_speed_rad_s, float)
+    if model.level == MECHANICAL:
+        return w.copy()
+    return (w - model.drive_params[:, FO_OFFSET]) / model.drive_params[:, FO_SLOPE]
 
 
 @njit(cache=True)
-def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, out):
+def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
+                       table, out):
     """Advance the drive chain by dt; see the module docstring for the array layout."""
     n = drive_state.shape[0]
     for i in range(n):

@@ -1,0 +1,142 @@
+"""The compiled plant step: the one place that sets the update order.
+
+One mechanical step of length dt:
+  1. the rotors' aerodynamic load at the current state (frame.rotor_wrench -> M_S per rotor);
+  2. propulsion (ESC, motor, battery) advanced over dt with its own sub-steps
+     (propulsion.advance_propulsion): new rotor speeds and their mean acceleration;
+  3. rigid body and tilt servos integrated with classical RK4 over dt (in n_sub equal sub-steps),
+     the rotor speed taken linear in time over the step;
+  4. the mean acceleration over the step (delta-v / dt) is what the accelerometer sees.
+Derivatives (``derivatives``) are kept apart from the integrator (``rk4_step``), so another
+integrator can be swapped in. Everything works on flat float64 arrays built once by plant.py.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .atmosphere import isa
+from .frame import add_body_drag, rotor_wrench
+from .ground import add_contact_wrench
+from .propulsion import advance_propulsion
+from .rigid_body import B_DRAG, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL, rigid_body_derivatives
+from .rotations import dcm_body_to_ned
+from .servo import servo_acceleration
+
+# diag layout: filled by derivatives()
+D_RHO, D_CONTACTS, D_SIZE = 0, 1, 2
+
+
+@njit(cache=True)
+def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos,
+                gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
+                dx, thrusts, torques, diag):
+    """State derivative dx of x = [rigid body (13), servo angle and rate per servo]."""
+    dcm = np.empty((3, 3))
+    dcm_body_to_ned(x[QUAT:QUAT + 4], dcm)
+    n_servo = (x.shape[0] - RIGID_STATE_SIZE) // 2
+    servo_state = x[RIGID_STATE_SIZE:]
+    servo_acc = np.empty(max(n_servo, 1))
+    for k in range(n_servo):
+        servo_acc[k] = servo_acceleration(servo_state[2 * k], servo_state[2 * k + 1], servo_cmd[k], servos[k])
+        dx[RIGID_STATE_SIZE + 2 * k] = servo_state[2 * k + 1]
+        dx[RIGID_STATE_SIZE + 2 * k + 1] = servo_acc[k]
+    # air velocity in body: R^T (v - wind)
+    v_air = np.empty(3)
+    for a in range(3):
+        v_air[a] = (dcm[0, a] * (x[VEL] - wind_ned[0]) + dcm[1, a] * (x[VEL + 1] - wind_ned[1])
+                    + dcm[2, a] * (x[VEL + 2] - wind_ned[2]))
+    rho = isa(home_alt - x[POS + 2])[2]
+    force_body = np.zeros(3)
+    force_ned = np.zeros(3)
+    moment = np.zeros(3)
+    axis = np.empty(3)
+    axis_rate = np.empty(3)
+    omega = x[RATE:RATE + 3]
+    rotor_wrench(v_air, omega, rho, rotor_speed, rotor_accel, servo_state, servo_acc, rotors, servos,
+                 prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, force_body, moment, thrusts, torques,
+                 axis, axis_rate)
+    add_body_drag(v_air, body[B_DRAG:B_DRAG + 3], force_body)
+    contacts = add_contact_wrench(x[POS:POS + 3], x[VEL:VEL + 3], dcm, omega, gear_points, gear_params,
+                                  force_ned, moment)
+    rigid_body_derivatives(x, dcm, force_body, force_ned, moment, body, dx)
+    diag[D_RHO] = rho
+    diag[D_CONTACTS] = contacts
+
+
+@njit(cache=True)
+def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points,
+             gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, thrusts, torques, diag):
+    """Advance x by h with classical RK4; rotor speed = speed0 + accel * t, t from t0."""
+    n = x.shape[0]
+    k1, k2, k3, k4 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    xs = np.empty(n)
+    w = np.empty(speed0.shape[0])
+    for i in range(w.shape[0]):
+        w[i] = speed0[i] + accel[i] * t0
+    derivatives(x, w, accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points, gear_params,
+                prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, k1, thrusts, torques, diag)
+    for i in range(w.shape[0]):
+        w[i] = speed0[i] + accel[i] * (t0 + 0.5 * h)
+    for j in range(n):
+        xs[j] = x[j] + 0.5 * h * k1[j]
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points, gear_params,
+                prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, k2, thrusts, torques, diag)
+    for j in range(n):
+        xs[j] = x[j] + 0.5 * h * k2[j]
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points, gear_params,
+                prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, k3, thrusts, torques, diag)
+    for i in range(w.shape[0]):
+        w[i] = speed0[i] + accel[i] * (t0 + h)
+    for j in range(n):
+        xs[j] = x[j] + h * k3[j]
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points, gear_params,
+                prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, k4, thrusts, torques, diag)
+    for j in range(n):
+        x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+
+@njit(cache=True)
+def plant_step(x, drive_state, battery_state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, level, home_alt,
+               body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct,
+               prop_cp, drive_params, battery_params, table, prop_out, accel_ned, thrusts, torques, diag):
+    """One mechanical step (see the module docstring). Returns False if the state went non-finite."""
+    n_rotor = rotors.shape[0]
+    # 1. aerodynamic load coefficient at the current state (M_S = c w^2), at a floor speed so that
+    #    a stopped rotor still has a defined coefficient
+    speed0 = np.empty(n_rotor)
+    probe = np.empty(n_rotor)
+    for i in range(n_rotor):
+        speed0[i] = drive_state[i, 0]
+        probe[i] = max(speed0[i], 50.0)
+    zero_accel = np.zeros(n_rotor)
+    scratch = np.empty(x.shape[0])
+    derivatives(x, probe, zero_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points,
+                gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, scratch, thrusts, torques, diag)
+    load_coef = np.empty(n_rotor)
+    for i in range(n_rotor):
+        load_coef[i] = torques[i] / (probe[i] * probe[i])
+    # 2. propulsion over dt
+    advance_propulsion(level, drive_state, battery_state, rotor_cmd, load_coef, dt, drive_params,
+                       battery_params, table, prop_out)
+    rotor_accel = prop_out[:n_rotor]
+    if level == 0:
+        for i in range(n_rotor):
+            speed0[i] = drive_state[i, 0]
+    # 3. rigid body and servos
+    v0 = x[VEL:VEL + 3].copy()
+    h = dt / n_sub
+    for s in range(n_sub):
+        rk4_step(x, h, s * h, speed0, rotor_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos,
+                 gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, thrusts,
+                 torques, diag)
+    # 4. mean acceleration over the step; the outputs at the end state
+    for a in range(3):
+        accel_ned[a] = (x[VEL + a] - v0[a]) / dt
+    derivatives(x, drive_state[:, 0], rotor_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos,
+                gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, scratch, thrusts,
+                torques, diag)
+    for j in range(x.shape[0]):
+        if not np.isfinite(x[j]):
+            return False
+    return True

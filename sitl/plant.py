@@ -1,0 +1,222 @@
+"""The plant: an airframe's parameters packed once into flat arrays, its state, and its step.
+
+    plant = Plant(load_airframe("airframes/tricopter.toml"))
+    plant.step(ActuatorCommands(throttle, servo_angles), dt_us=4000)
+    truth = plant.truth()
+
+The update order lives in kernel.plant_step. The plant starts, and resets, at rest on flat ground
+in the static equilibrium of its landing gear, so it stays put until the rotors lift it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import fsolve
+
+from . import kernel, propulsion
+from .airframe import Airframe
+from .atmosphere import STANDARD_GRAVITY_M_S2
+from .frame import build_rotor_params
+from .ground import build_gear_params
+from .propeller import build_propeller
+from .rigid_body import B_DRAG, B_GRAVITY, B_INERTIA, B_KQ, B_MASS, B_SIZE, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL
+from .rotations import dcm_body_to_ned, quaternion_from_euler
+from .servo import build_servo_params
+from .types import ActuatorCommands, Truth
+
+MAX_RIGID_SUBSTEP_S = 0.0025
+
+
+class PlantDiverged(RuntimeError):
+    """The state became non-finite: the step is refused and the state before it kept."""
+
+
+@dataclass(frozen=True)
+class KernelParams:
+    """Everything the compiled kernel needs about one airframe, as flat arrays."""
+
+    body: np.ndarray
+    rotors: np.ndarray
+    servos: np.ndarray
+    gear_points: np.ndarray
+    gear_params: np.ndarray
+    prop_scalars: np.ndarray
+    prop_rpm: np.ndarray
+    prop_adv: np.ndarray
+    prop_ct: np.ndarray
+    prop_cp: np.ndarray
+
+    @classmethod
+    def from_airframe(cls, airframe: Airframe) -> "KernelParams":
+        b = airframe.section("body")
+        body = np.zeros(B_SIZE)
+        body[B_MASS] = airframe.mass_kg
+        body[B_INERTIA:B_INERTIA + 3] = np.diag(airframe.inertia_kg_m2)
+        body[B_KQ] = b["quaternion_norm_gain_per_s"]
+        body[B_DRAG:B_DRAG + 3] = b["drag_coefficient_n_s2_m2"]
+        body[B_GRAVITY] = STANDARD_GRAVITY_M_S2
+        points, gear = build_gear_params(airframe)
+        p = build_propeller(airframe)
+        return cls(body, build_rotor_params(airframe), build_servo_params(airframe), points, gear,
+                   p.scalars, p.speed_rpm, p.advance_ratio, p.ct, p.cp)
+
+    def args(self) -> tuple:
+        return (self.body, self.rotors, self.servos, self.gear_points, self.gear_params, self.prop_scalars,
+                self.prop_rpm, self.prop_adv, self.prop_ct, self.prop_cp)
+
+
+def state_size(airframe: Airframe) -> int:
+    return RIGID_STATE_SIZE + 2 * len(airframe.servos)
+
+
+def evaluate_derivatives(params: KernelParams, x: np.ndarray, rotor_speed: np.ndarray, servo_cmd: np.ndarray,
+                         wind_ned=np.zeros(3), home_altitude_m: float = 0.0,
+                         rotor_accel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """State derivative at x with given rotor speeds (for trim, linearisation and tests).
+    Returns (dx, thrust per rotor, shaft torque per rotor)."""
+    n = params.rotors.shape[0]
+    dx = np.zeros_like(x)
+    thrusts, torques, diag = np.zeros(n), np.zeros(n), np.zeros(kernel.D_SIZE)
+    kernel.derivatives(x, np.asarray(rotor_speed, float),
+                       np.zeros(n) if rotor_accel is None else np.asarray(rotor_accel, float),
+                       np.asarray(servo_cmd, float), np.asarray(wind_ned, float), float(home_altitude_m),
+                       *params.args(), dx, thrusts, torques, diag)
+    return dx, thrusts, torques
+
+
+def ground_equilibrium(params: KernelParams, n_state: int) -> np.ndarray:
+    """State at rest on the ground: height, roll and pitch at which the gear carries the weight."""
+    n_rotor = params.rotors.shape[0]
+    feet = params.gear_points
+
+    def state(v):
+        x = np.zeros(n_state)
+        x[POS + 2] = v[0]
+        x[QUAT:QUAT + 4] = quaternion_from_euler(v[1], v[2], 0.0)
+        return x
+
+    def residual(v):
+        dx, _, _ = evaluate_derivatives(params, state(v), np.zeros(n_rotor), np.zeros(max(n_state - 13, 0) // 2))
+        return [dx[VEL + 2], dx[RATE], dx[RATE + 1]]
+
+    z_touch = -float(np.max(feet[:, 2]))
+    weight = params.body[B_MASS] * params.body[B_GRAVITY]
+    guess = [z_touch + weight / (params.gear_params[0] * len(feet)), 0.0, 0.0]
+    v, info, ok, msg = fsolve(residual, guess, full_output=True, xtol=1e-13)
+    if ok != 1 or np.max(np.abs(residual(v))) > 1e-8:
+        raise ValueError(f"landing gear has no static equilibrium ({msg}); check landing_gear.contact_points_m")
+    return state(v)
+
+
+class Plant:
+    """One vehicle: parameters, state, and the step that advances it."""
+
+    def __init__(self, airframe: Airframe, fidelity: str | None = None, home_altitude_m: float = 0.0):
+        self.airframe = airframe
+        self.fidelity = fidelity or airframe.fidelity
+        if self.fidelity not in propulsion.LEVELS:
+            raise ValueError(f"unknown fidelity {self.fidelity!r}; expected one of {sorted(propulsion.LEVELS)}")
+        self.home_altitude_m = float(home_altitude_m)
+        self.params = KernelParams.from_airframe(airframe)
+        self.propulsion = propulsion.build_propulsion(airframe, self.fidelity)
+        self.n_rotors = len(airframe.rotors)
+        self.n_servos = len(airframe.servos)
+        self._rest_state = ground_equilibrium(self.params, state_size(airframe))
+        self.wind_ned = np.zeros(3)
+        self._prop_out = np.zeros(2 * self.n_rotors + 4)
+        self._accel = np.zeros(3)
+        self._thrusts = np.zeros(self.n_rotors)
+        self._torques = np.zeros(self.n_rotors)
+        self._diag = np.zeros(kernel.D_SIZE)
+        self.reset()
+
+    def reset(self, state: np.ndarray | None = None) -> None:
+        """At rest on the ground (or at a given state), rotors stopped, battery as initially."""
+        self.x = (self._rest_state if state is None else np.asarray(state, float)).copy()
+        self.drive_state = propulsion.initial_drive_state(self.propulsion)
+        self.battery_state = propulsion.initial_battery_state(self.propulsion)
+        self.time_us = 0
+        self._accel[:] = 0.0
+        self._servo_cmd = self.x[RIGID_STATE_SIZE::2].copy()
+        self._prop_out[:] = 0.0
+        self._prop_out[self.n_rotors:self.n_rotors + 4] = propulsion.battery_readout(self.propulsion,
+                                                                                      self.battery_state)
+        self._rotor_cmd = np.zeros(self.n_rotors)
+        self._refresh_outputs()
+
+    def set_wind(self, wind_ned_m_s) -> None:
+        w = np.asarray(wind_ned_m_s, float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"wind must be three finite numbers (NED, m/s), got {wind_ned_m_s!r}")
+        self.wind_ned = w
+
+    def step(self, commands: ActuatorCommands, dt_us: int) -> None:
+        """Advance by dt_us microseconds holding the commands."""
+        if dt_us <= 0:
+            raise ValueError(f"dt_us must be positive, got {dt_us}")
+        if self.fidelity == "mechanical":
+            if commands.rotor_speed_rad_s is None:
+                raise ValueError("fidelity 'mechanical' needs ActuatorCommands.rotor_speed_rad_s")
+            rotor_cmd = np.asarray(commands.rotor_speed_rad_s, float)
+        else:
+            rotor_cmd = np.clip(np.asarray(commands.rotor_throttle, float), 0.0, 1.0)
+        servo_cmd = np.asarray(commands.servo_angle_rad, float)
+        if rotor_cmd.shape != (self.n_rotors,) or servo_cmd.shape != (self.n_servos,):
+            raise ValueError(f"expected {self.n_rotors} rotor and {self.n_servos} servo commands, "
+                             f"got {rotor_cmd.shape} and {servo_cmd.shape}")
+        if not (np.all(np.isfinite(rotor_cmd)) and np.all(np.isfinite(servo_cmd))):
+            raise ValueError(f"non-finite actuator command: rotors {rotor_cmd}, servos {servo_cmd}")
+        dt = dt_us * 1e-6
+        n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
+        saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
+        servo = servo_cmd if self.n_servos else np.zeros(1)
+        ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd, servo, self.wind_ned, dt,
+                               n_sub, propulsion.LEVELS[self.fidelity], self.home_altitude_m, *self.params.args(),
+                               self.propulsion.drive_params, self.propulsion.battery_params, self.propulsion.table,
+                               self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
+        if not ok:
+            self.x, self.drive_state, self.battery_state = saved
+            raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "
+                                f"{rotor_cmd} and servo commands {servo_cmd}; step refused")
+        self._servo_cmd = servo_cmd.copy()
+        self._rotor_cmd = rotor_cmd.copy()
+        self.time_us += int(dt_us)
+        self._refresh_outputs()
+
+    def _refresh_outputs(self) -> None:
+        dcm = np.empty((3, 3))
+        dcm_body_to_ned(self.x[QUAT:QUAT + 4], dcm)
+        self._dcm = dcm
+
+    @property
+    def thrusts_n(self) -> np.ndarray:
+        return self._thrusts.copy()
+
+    def truth(self) -> Truth:
+        x, n = self.x, self.n_rotors
+        accel = self._accel.copy()
+        specific = self._dcm.T @ (accel - np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2]))
+        out = self._prop_out
+        return Truth(
+            time_us=self.time_us,
+            position_ned_m=x[POS:POS + 3].copy(),
+            velocity_ned_m_s=x[VEL:VEL + 3].copy(),
+            quaternion_wxyz=x[QUAT:QUAT + 4] / np.linalg.norm(x[QUAT:QUAT + 4]),
+            angular_velocity_frd_rad_s=x[RATE:RATE + 3].copy(),
+            acceleration_ned_m_s2=accel,
+            specific_force_frd_m_s2=specific,
+            rotor_speed_rad_s=self.drive_state[:, 0].copy(),
+            servo_angle_rad=x[RIGID_STATE_SIZE::2].copy(),
+            air_density_kg_m3=float(self._diag[kernel.D_RHO]) if self.time_us else
+            float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
+            altitude_amsl_m=self.home_altitude_m - float(x[POS + 2]),
+            wind_ned_m_s=self.wind_ned.copy(),
+            on_ground=bool(self._diag[kernel.D_CONTACTS] > 0) if self.time_us else True,
+            battery_voltage_v=float(out[n]),
+            battery_current_a=float(out[n + 1]),
+            battery_soc=float(out[n + 2]),
+            battery_consumed_mah=float(out[n + 3]),
+            motor_current_a=out[n + 4:2 * n + 4].copy(),
+        )
