@@ -142,6 +142,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "frame_type": Key("int", low=0, high=20),
         "motor_channels": Key("ints", low=1, high=32, doc="SERVOn (1-based) that drives each rotor"),
         "servo_channels": Key("ints", required=False, low=1, high=32, default=[]),
+        # PWM ranges of the outputs (ardupilot-sitl-notes.md section 4); written to the .parm files
+        # by sitl/ardupilot_params.py and used by mavlink_bridge/ardupilot_json.py to decode them.
+        "motor_pwm_min_us": Key("int", required=False, low=800, high=2200, default=1000, doc="MOT_PWM_MIN"),
+        "motor_pwm_max_us": Key("int", required=False, low=800, high=2200, default=2000, doc="MOT_PWM_MAX"),
+        "servo_pwm_min_us": Key("ints", required=False, low=800, high=2200, default=None,
+                                doc="SERVOn_MIN of each servo, in servo order"),
+        "servo_pwm_trim_us": Key("ints", required=False, low=800, high=2200, default=None,
+                                 doc="SERVOn_TRIM of each servo, in servo order"),
+        "servo_pwm_max_us": Key("ints", required=False, low=800, high=2200, default=None,
+                                doc="SERVOn_MAX of each servo, in servo order"),
+        "servo_reversed": Key("ints", required=False, low=0, high=1, default=None,
+                              doc="SERVOn_REVERSED (0 or 1) of each servo, in servo order"),
+        "yaw_servo_angle_deg": Key("float", required=False, low=5.0, high=80.0, default=None,
+                                   doc="MOT_YAW_SV_ANGLE: tail tilt at SERVOn_MAX (tricopter)"),
     },
 }
 ARRAY_SECTIONS = {"rotor", "servo"}
