@@ -1,7 +1,8 @@
 """The compiled plant step: the one place that sets the update order.
 
 One mechanical step of length dt:
-  1. the rotors' aerodynamic load at the current state (frame.rotor_wrench -> M_S per rotor);
+  1. the rotors' aerodynamic load at the current state (M_S = c w^2 per rotor, c from the shaft
+     torques of the previous step's last evaluation: update_load_coef);
   2. propulsion (ESC, motor, battery) advanced over dt with its own sub-steps
      (propulsion.advance_propulsion): new rotor speeds and their mean acceleration;
   3. rigid body and tilt servos integrated with classical RK4 over dt (in n_sub equal sub-steps),
@@ -18,6 +19,7 @@ from numba import njit
 from .atmosphere import isa
 from .frame import add_body_drag, rotor_wrench
 from .ground import add_contact_wrench
+from .propeller import thrust_torque
 from .propulsion import advance_propulsion
 from .rigid_body import B_DRAG, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL, rigid_body_derivatives
 from .rotations import dcm_body_to_ned
@@ -25,6 +27,7 @@ from .servo import servo_acceleration
 
 # diag layout: filled by derivatives()
 D_RHO, D_CONTACTS, D_SIZE = 0, 1, 2
+LOAD_PROBE_RAD_S = 50.0
 
 
 @njit(cache=True)
@@ -97,32 +100,37 @@ def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, body, rotor
 
 
 @njit(cache=True)
+def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
+                     load_coef):
+    """Aerodynamic load coefficient c (M_S = c w^2) of each rotor for the next step, from the shaft
+    torques just evaluated; below LOAD_PROBE_RAD_S (where the advance ratio is ill-defined) the static
+    coefficient at that speed."""
+    rho = isa(home_alt - x[POS + 2])[2]
+    for i in range(rotor_speed.shape[0]):
+        w = rotor_speed[i]
+        if w > LOAD_PROBE_RAD_S:
+            load_coef[i] = torques[i] / (w * w)
+        else:
+            load_coef[i] = thrust_torque(LOAD_PROBE_RAD_S, 0.0, rho, prop_scalars, prop_rpm, prop_adv, prop_ct,
+                                         prop_cp)[1] / LOAD_PROBE_RAD_S ** 2
+
+
+@njit(cache=True)
 def plant_step(x, drive_state, battery_state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, level, home_alt,
                body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct,
-               prop_cp, drive_params, battery_params, table, prop_out, accel_ned, thrusts, torques, diag):
-    """One mechanical step (see the module docstring). Returns False if the state went non-finite."""
+               prop_cp, drive_params, battery_params, table, load_coef, prop_out, accel_ned, thrusts, torques,
+               diag):
+    """One mechanical step (see the module docstring). load_coef holds the rotors' load at the
+    current state on entry and is updated for the next step. Returns False if the state went
+    non-finite."""
     n_rotor = rotors.shape[0]
-    # 1. aerodynamic load coefficient at the current state (M_S = c w^2), at a floor speed so that
-    #    a stopped rotor still has a defined coefficient
-    speed0 = np.empty(n_rotor)
-    probe = np.empty(n_rotor)
-    for i in range(n_rotor):
-        speed0[i] = drive_state[i, 0]
-        probe[i] = max(speed0[i], 50.0)
-    zero_accel = np.zeros(n_rotor)
-    scratch = np.empty(x.shape[0])
-    derivatives(x, probe, zero_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos, gear_points,
-                gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, scratch, thrusts, torques, diag)
-    load_coef = np.empty(n_rotor)
-    for i in range(n_rotor):
-        load_coef[i] = torques[i] / (probe[i] * probe[i])
-    # 2. propulsion over dt
+    speed0 = drive_state[:, 0].copy()
+    # 2. propulsion over dt (1. is load_coef, computed at the end of the previous step)
     advance_propulsion(level, drive_state, battery_state, rotor_cmd, load_coef, dt, drive_params,
                        battery_params, table, prop_out)
     rotor_accel = prop_out[:n_rotor]
     if level == 0:
-        for i in range(n_rotor):
-            speed0[i] = drive_state[i, 0]
+        speed0[:] = drive_state[:, 0]
     # 3. rigid body and servos
     v0 = x[VEL:VEL + 3].copy()
     h = dt / n_sub
@@ -130,12 +138,15 @@ def plant_step(x, drive_state, battery_state, rotor_cmd, servo_cmd, wind_ned, dt
         rk4_step(x, h, s * h, speed0, rotor_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos,
                  gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, thrusts,
                  torques, diag)
-    # 4. mean acceleration over the step; the outputs at the end state
+    # 4. mean acceleration over the step; the outputs and the rotor load at the end state
     for a in range(3):
         accel_ned[a] = (x[VEL + a] - v0[a]) / dt
+    scratch = np.empty(x.shape[0])
     derivatives(x, drive_state[:, 0], rotor_accel, servo_cmd, wind_ned, home_alt, body, rotors, servos,
                 gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp, scratch, thrusts,
                 torques, diag)
+    update_load_coef(x, drive_state[:, 0], thrusts, torques, home_alt, prop_scalars, prop_rpm, prop_adv, prop_ct,
+                     prop_cp, load_coef)
     for j in range(x.shape[0]):
         if not np.isfinite(x[j]):
             return False

@@ -26,7 +26,7 @@ from .rotations import dcm_body_to_ned, quaternion_from_euler
 from .servo import build_servo_params
 from .types import ActuatorCommands, Truth
 
-MAX_RIGID_SUBSTEP_S = 0.0025
+MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
 
 
 class PlantDiverged(RuntimeError):
@@ -144,6 +144,9 @@ class Plant:
         self._prop_out[self.n_rotors:self.n_rotors + 4] = propulsion.battery_readout(self.propulsion,
                                                                                       self.battery_state)
         self._rotor_cmd = np.zeros(self.n_rotors)
+        self._load_coef = np.zeros(self.n_rotors)
+        kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
+                                *self.params.args()[5:], self._load_coef)
         self._refresh_outputs()
 
     def set_wind(self, wind_ned_m_s) -> None:
@@ -175,7 +178,7 @@ class Plant:
         ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd, servo, self.wind_ned, dt,
                                n_sub, propulsion.LEVELS[self.fidelity], self.home_altitude_m, *self.params.args(),
                                self.propulsion.drive_params, self.propulsion.battery_params, self.propulsion.table,
-                               self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
+                               self._load_coef, self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
         if not ok:
             self.x, self.drive_state, self.battery_state = saved
             raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "

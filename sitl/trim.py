@@ -143,3 +143,25 @@ def linearise(params: KernelParams, x0: np.ndarray, rotor_speed, servo_cmd, home
         e[j] = step
         a[:, j] = (f(e) - f(-e)) / (2 * step)
     return a
+
+
+def full_throttle_thrust(airframe: Airframe, fidelity: str | None = None) -> float:
+    """Static thrust of all rotors together at full throttle, in steady state (N), found by
+    bisection on the rotor speed at which the propulsion's steady throttle reaches 1."""
+    params = KernelParams.from_airframe(airframe)
+    model = propulsion.build_propulsion(airframe, fidelity)
+    n, m = len(airframe.rotors), len(airframe.servos)
+    x = hover_state(airframe, np.zeros(m), 0.0, 0.0)
+
+    def load(w):
+        _, thrusts, torques = evaluate_derivatives(params, x, np.full(n, w), np.zeros(m))
+        return thrusts, torques
+
+    lo, hi = 0.0, 20000.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if np.max(propulsion.steady_throttle(model, airframe, np.full(n, mid), load(mid)[1])) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(load(lo)[0].sum())

@@ -1,0 +1,90 @@
+"""`sitl bench`: how fast the plant steps, per airframe and fidelity level.
+
+The figure is the compiled step loop (kernel.plant_step called back to back from compiled code, as
+the daemon's hot path runs it) at a 250 Hz mechanical step, holding the hover commands in the air;
+``python_steps_per_s`` adds the Python-level Plant.step around it (argument checks, the copy kept
+for a refused step). Real-time factor = steps/s / 250.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numba import njit
+
+from . import kernel, propulsion
+from .airframe import load_airframe, shipped_airframes
+from .plant import Plant
+from .trim import find_hover
+from .types import ActuatorCommands
+
+STEP_US = 4000
+STEP_RATE_HZ = 1e6 / STEP_US
+
+
+@njit(cache=True)
+def run_steps(n_steps, x, drive_state, battery_state, rotor_cmd, servo_cmd, wind, dt, n_sub, level, home_alt,
+              body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
+              drive_params, battery_params, table, load_coef, prop_out, accel, thrusts, torques, diag):
+    ok = True
+    for _ in range(n_steps):
+        ok = kernel.plant_step(x, drive_state, battery_state, rotor_cmd, servo_cmd, wind, dt, n_sub, level,
+                               home_alt, body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm,
+                               prop_adv, prop_ct, prop_cp, drive_params, battery_params, table, load_coef, prop_out,
+                               accel, thrusts, torques, diag) and ok
+    return ok
+
+
+def _hover_plant(airframe, fidelity):
+    trim = find_hover(airframe, None if fidelity == "mechanical" else fidelity)
+    plant = Plant(airframe, fidelity)
+    plant.reset(trim.state)
+    cmd = ActuatorCommands(np.clip(trim.throttles, 0, 1), trim.servo_angles_rad.copy(),
+                           trim.rotor_speeds_rad_s.copy() if fidelity == "mechanical" else None)
+    rotor_cmd = trim.rotor_speeds_rad_s.copy() if fidelity == "mechanical" else cmd.rotor_throttle
+    return plant, cmd, rotor_cmd
+
+
+def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
+    plant, cmd, rotor_cmd = _hover_plant(airframe, fidelity)
+    servo = cmd.servo_angle_rad if plant.n_servos else np.zeros(1)
+    args = lambda: (plant.x, plant.drive_state, plant.battery_state, rotor_cmd, servo, plant.wind_ned,  # noqa: E731
+                    STEP_US * 1e-6, 1, propulsion.LEVELS[fidelity], plant.home_altitude_m, *plant.params.args(),
+                    plant.propulsion.drive_params, plant.propulsion.battery_params, plant.propulsion.table,
+                    plant._load_coef, plant._prop_out, plant._accel, plant._thrusts, plant._torques, plant._diag)
+    run_steps(10, *args())
+    n, elapsed = 100, 0.0
+    while elapsed < seconds:
+        n *= 2
+        t0 = time.perf_counter()
+        run_steps(n, *args())
+        elapsed = time.perf_counter() - t0
+    steps_per_s = n / elapsed
+    m, t0 = max(200, n // 20), time.perf_counter()
+    for _ in range(m):
+        plant.step(cmd, STEP_US)
+    py_rate = m / (time.perf_counter() - t0)
+    return {"airframe": airframe.name, "fidelity": fidelity, "steps_per_s": round(steps_per_s),
+            "real_time_factor": round(steps_per_s / STEP_RATE_HZ, 1), "python_steps_per_s": round(py_rate),
+            "step_us": STEP_US}
+
+
+def levels_of(airframe) -> list[str]:
+    """Fidelity levels the airframe has data for."""
+    out = []
+    for level in propulsion.LEVELS:
+        try:
+            propulsion.build_propulsion(airframe, level)
+        except ValueError:
+            continue
+        out.append(level)
+    return out
+
+
+def bench_all(paths=None, seconds: float = 1.0) -> list[dict]:
+    rows = []
+    for path in paths or shipped_airframes():
+        airframe = load_airframe(path)
+        for level in levels_of(airframe):
+            rows.append(bench_plant(airframe, level, seconds))
+    return rows
