@@ -157,10 +157,16 @@ def full_throttle_thrust(airframe: Airframe, fidelity: str | None = None) -> flo
         _, thrusts, torques = evaluate_derivatives(params, x, np.full(n, w), np.zeros(m))
         return thrusts, torques
 
+    def reachable(w):
+        try:
+            return np.max(propulsion.steady_throttle(model, airframe, np.full(n, w), load(w)[1])) < 1.0
+        except ValueError:      # no throttle holds this speed (the battery cannot deliver the power)
+            return False
+
     lo, hi = 0.0, 20000.0
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if np.max(propulsion.steady_throttle(model, airframe, np.full(n, mid), load(mid)[1])) < 1.0:
+        if reachable(mid):
             lo = mid
         else:
             hi = mid

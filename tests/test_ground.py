@@ -7,16 +7,24 @@ import pytest
 from sitl.atmosphere import STANDARD_GRAVITY_M_S2
 from sitl.plant import Plant
 from sitl.rigid_body import POS, VEL
+from sitl.rotations import dcm_body_to_ned
 from sitl.types import ActuatorCommands
 
 from conftest import airframe_variant
 
 
 def energy(plant: Plant) -> float:
+    """Kinetic + gravitational + elastic energy of the feet's springs."""
     m = plant.airframe.mass_kg
     v = plant.x[VEL:VEL + 3]
     w = plant.x[10:13]
-    return 0.5 * m * v @ v + 0.5 * w @ plant.airframe.inertia_kg_m2 @ w - m * STANDARD_GRAVITY_M_S2 * plant.x[POS + 2]
+    gear = plant.airframe.section("landing_gear")
+    dcm = np.empty((3, 3))
+    dcm_body_to_ned(plant.x[6:10], dcm)
+    depth = plant.x[POS + 2] + (dcm @ np.array(gear["contact_points_m"]).T)[2]
+    elastic = 0.5 * gear["stiffness_n_m"] * np.sum(np.clip(depth, 0, None) ** 2)
+    return (0.5 * m * v @ v + 0.5 * w @ plant.airframe.inertia_kg_m2 @ w
+            - m * STANDARD_GRAVITY_M_S2 * plant.x[POS + 2] + elastic)
 
 
 @pytest.mark.parametrize("name", ["tricopter", "quad_x", "hexa_x"])
