@@ -1,0 +1,488 @@
+"""PX4's simulator MAVLink API (``simulator_mavlink``), lockstep, as a :class:`~mavlink_bridge.link.AutopilotLink`.
+
+Contract: autopilot-protocols.md §1 and px4-sitl-notes.md §2-3 (PX4 v1.16). In short:
+
+- Transport. TCP by default: we listen on 127.0.0.1:4560+N and PX4 connects as the client, retrying
+  (§1.1). UDP (``udp=True``, PX4 started with ``simulator_mavlink start -u 14560+N``): PX4 binds the
+  port and answers the source of the first datagram, so we send first (px4-sitl-notes §1). MAVLink 2,
+  common dialect, parsed incrementally from the stream; malformed frames are counted and dropped.
+- Out, every step: HIL_SENSOR id 0 with ``time_usec`` = PX4 time (sim time since the session started,
+  never 0, §1.8.1), accel + gyro bits 0x3F, mag bits 0x1C0 and all three baro bits 0x1A00 at their
+  rates (a group is accepted only with all its bits, px4-sitl-notes §3; bit 31 RESET is ignored by
+  PX4 and never sent). HIL_GPS at its rate with UNIX-epoch ``time_usec`` (PX4 copies it into
+  ``time_utc_usec``, §1.5), eph/epv in cm. HIL_STATE_QUATERNION at the interval PX4 asks for with
+  MAV_CMD_SET_MESSAGE_INTERVAL (default 5000 us, §1.6), accelerations in mm/s^2 (what PX4 decodes).
+- In: HIL_ACTUATOR_CONTROLS; index i = PWM_MAIN_FUNC(i+1), mapped to rotors and servos by the
+  airframe's ``[px4]`` channels; motors clamped to [0, 1], servos [-1, 1] -> [min_rad, max_rad].
+  Disarmed (mode bit 128 clear) stops the motors and centres the servos (PX4 sends all zeros then,
+  §1.7). Non-finite values are counted and treated as 0.
+- Lockstep (§1.8, px4-sitl-notes §2): until PX4's first HIL_ACTUATOR_CONTROLS we stream sensors
+  without waiting, at real time (``wants_real_time``: running flat out then pushed 16 s of sim time
+  through PX4's start-up, px4-sitl-notes §2.5). After it, every HIL_SENSOR(t) is answered by one
+  HIL_ACTUATOR_CONTROLS with time_usec >= t, which we wait for with a bounded wall-clock timeout
+  (``lockstep_timeout_s``), then step on the previous controls and count a timeout. The bound is short
+  (50 ms against PX4's own 1 s receive timeout), so the two-sided lockstep deadlock of Gazebo's old
+  1 s wait cannot happen (§5.2, gazebo-classic #1091); unlike Gazebo we also wait while disarmed, or
+  ``--fast`` would flood a disarmed PX4 with sensor data. Our own addition (§6.3): controls older
+  than 0.2 s of sim time stop the motors.
+- Sessions: a new TCP connection (or in UDP mode a second HEARTBEAT, i.e. a restarted PX4) starts a
+  session: the step after it has ``reset=True`` so the daemon puts the plant back on the ground
+  (EKF2 does not survive jumps, §5.13). TCP EOF or reset, or in UDP mode 1 s without any message
+  once lockstep was engaged, ends it; in TCP mode ``next_step`` then blocks until the next PX4.
+"""
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mavlink_bridge.link import StepRequest  # noqa: E402
+from sitl.airframe import Airframe  # noqa: E402
+from sitl.sensors import Home, MapProjection, SensorConfig, SensorSample, SensorSuite  # noqa: E402
+from sitl.types import ActuatorCommands, Truth  # noqa: E402
+
+TCP_BASE_PORT = 4560
+UDP_BASE_PORT = 14560
+DEFAULT_STEP_US = 4000                       # 250 Hz, IMU_INTEG_RATE 250 (§1.4)
+SIM_SYSID, SIM_COMPID = 1, 200               # what Gazebo packs with; PX4 does not check (§1.2)
+
+FIELDS_ACCEL = 0x0007
+FIELDS_GYRO = 0x0038
+FIELDS_MAG = 0x01C0
+FIELDS_BARO = 0x1A00                         # ABS_PRESSURE | PRESSURE_ALT | TEMPERATURE (PX4 SensorSource::BARO)
+MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED          # 128
+FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
+DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
+STALE_CONTROLS_US = 200_000
+UDP_PEER_TIMEOUT_S = 1.0
+
+
+def _i(value: float, lo: int, hi: int) -> int:
+    """Round and clamp to an integer field's range (never raises on a large value)."""
+    return int(min(hi, max(lo, round(value))))
+
+
+def pack_hil_sensor(mav: mavlink.MAVLink, time_usec: int, s: SensorSample) -> bytes:
+    """HIL_SENSOR (107) in PX4's units: m/s^2, rad/s, gauss, hPa, degC; fields_updated by group."""
+    fields = FIELDS_ACCEL | FIELDS_GYRO
+    mx = my = mz = 0.0
+    if s.mag_frd_gauss is not None:
+        fields |= FIELDS_MAG
+        mx, my, mz = (float(v) for v in s.mag_frd_gauss)
+    p_hpa = alt = temp = 0.0
+    if s.pressure_pa is not None:
+        fields |= FIELDS_BARO
+        p_hpa, alt, temp = s.pressure_pa / 100.0, s.pressure_altitude_m, s.temperature_c
+    a, g = s.accel_frd_m_s2, s.gyro_frd_rad_s
+    return mavlink.MAVLink_hil_sensor_message(
+        time_usec, float(a[0]), float(a[1]), float(a[2]), float(g[0]), float(g[1]), float(g[2]),
+        mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0).pack(mav)
+
+
+def pack_hil_gps(mav: mavlink.MAVLink, utc_usec: int, fix) -> bytes:
+    """HIL_GPS (113): degE7, mm, eph/epv in cm (as PX4 reads them, §1.5), cm/s NED, cog in cdeg."""
+    vn, ve, vd = (float(v) for v in fix.velocity_ned_m_s)
+    ground = math.hypot(vn, ve)
+    cog = _i((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
+    return mavlink.MAVLink_hil_gps_message(
+        utc_usec, fix.fix_type, _i(fix.lat_deg * 1e7, -900000000, 900000000),
+        _i(fix.lon_deg * 1e7, -1800000000, 1800000000), _i(fix.alt_m * 1000.0, -2**31, 2**31 - 1),
+        _i(fix.eph_m * 100.0, 0, 65534), _i(fix.epv_m * 100.0, 0, 65534), _i(ground * 100.0, 0, 65534),
+        _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
+        cog, fix.satellites, 0, 0).pack(mav)
+
+
+def pack_hil_state_quaternion(mav: mavlink.MAVLink, time_usec: int, truth: Truth, projection: MapProjection,
+                              home: Home) -> bytes:
+    """HIL_STATE_QUATERNION (115): ground truth; lat/lon by PX4's MapProjection, alt mm, cm/s, mm/s^2."""
+    p, v = truth.position_ned_m, truth.velocity_ned_m_s
+    lat, lon = projection.reproject(float(p[0]), float(p[1]))
+    air = v - truth.wind_ned_m_s
+    tas = float(np.linalg.norm(air))
+    ias = tas * math.sqrt(max(truth.air_density_kg_m3, 0.0) / 1.225)
+    acc = truth.acceleration_ned_m_s2 * 1000.0   # PX4 divides by 1000 into m/s^2 (§1.6)
+    w = truth.angular_velocity_frd_rad_s
+    return mavlink.MAVLink_hil_state_quaternion_message(
+        time_usec, [float(q) for q in truth.quaternion_wxyz], float(w[0]), float(w[1]), float(w[2]),
+        _i(lat * 1e7, -900000000, 900000000), _i(lon * 1e7, -1800000000, 1800000000),
+        _i((home.alt_m - float(p[2])) * 1000.0, -2**31, 2**31 - 1),
+        _i(v[0] * 100.0, -32768, 32767), _i(v[1] * 100.0, -32768, 32767), _i(v[2] * 100.0, -32768, 32767),
+        _i(ias * 100.0, 0, 65535), _i(tas * 100.0, 0, 65535),
+        _i(acc[0], -32768, 32767), _i(acc[1], -32768, 32767), _i(acc[2], -32768, 32767)).pack(mav)
+
+
+class ActuatorMap:
+    """HIL_ACTUATOR_CONTROLS -> ActuatorCommands from the airframe's [px4] channels (§1.7)."""
+
+    def __init__(self, airframe: Airframe):
+        px4 = airframe.section("px4")
+        self.motor_channels = np.array(px4["motor_channels"], dtype=int)
+        self.servo_channels = np.array(px4["servo_channels"], dtype=int)
+        self.servo_min = np.array([s.min_rad for s in airframe.servos])
+        self.servo_max = np.array([s.max_rad for s in airframe.servos])
+        self.non_finite = 0
+
+    def idle(self) -> ActuatorCommands:
+        """Motors stopped, servos centred (what an all-zero, disarmed message means)."""
+        return ActuatorCommands(np.zeros(len(self.motor_channels)), 0.5 * (self.servo_min + self.servo_max))
+
+    def decode(self, controls, mode: int) -> ActuatorCommands:
+        c = np.array(controls, dtype=float)
+        bad = ~np.isfinite(c)
+        if bad.any():
+            self.non_finite += int(bad.sum())
+            c[bad] = 0.0
+        if not mode & MODE_ARMED:
+            return self.idle()
+        throttle = np.clip(c[self.motor_channels], 0.0, 1.0)
+        u = np.clip(c[self.servo_channels], -1.0, 1.0)
+        return ActuatorCommands(throttle, self.servo_min + 0.5 * (u + 1.0) * (self.servo_max - self.servo_min))
+
+
+@dataclass
+class LinkStats:
+    """Counters a user or a test can read (``Px4Link.stats``)."""
+
+    sessions: int = 0
+    sensor_messages: int = 0
+    gps_messages: int = 0
+    state_messages: int = 0
+    actuator_messages: int = 0
+    stale_actuator_messages: int = 0
+    malformed_frames: int = 0
+    other_messages: int = 0
+    lockstep_timeouts: int = 0
+    stale_control_stops: int = 0
+    non_finite_controls: int = 0
+    heartbeats: int = 0
+    wait_s: float = 0.0              # wall time spent waiting for PX4 in lockstep
+    messages_by_type: dict = field(default_factory=dict)
+
+
+class _Tcp:
+    """We listen; PX4 connects as the client (§1.1)."""
+
+    def __init__(self, host: str, port: int):
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.server.bind((host, port))
+        except OSError as e:
+            self.server.close()
+            raise OSError(f"cannot listen on TCP {host}:{port} for PX4: {e.strerror} "
+                          f"(another simulator on this instance? use --instance N)") from None
+        self.server.listen(1)
+        self.address = self.server.getsockname()
+        self.conn: socket.socket | None = None
+
+    def describe(self) -> str:
+        return f"tcp://{self.address[0]}:{self.address[1]} (PX4 connects: simulator_mavlink start -c {self.address[1]})"
+
+    def accept(self, timeout_s: float) -> bool:
+        r, _, _ = select.select([self.server], [], [], timeout_s)
+        if not r:
+            return False
+        self.conn, _ = self.server.accept()
+        self.conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.conn.setblocking(False)
+        return True
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self._send_nonblocking(data)
+            return True
+        except OSError:
+            return False
+
+    def _send_nonblocking(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = self.conn.send(view)
+                view = view[n:]
+            except BlockingIOError:
+                select.select([], [self.conn], [], 1.0)
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        """Bytes (maybe empty on timeout), or None when PX4 closed the connection."""
+        if timeout_s > 0:
+            r, _, _ = select.select([self.conn], [], [], timeout_s)
+            if not r:
+                return b""
+        try:
+            data = self.conn.recv(65536)
+        except BlockingIOError:
+            return b""
+        except OSError:
+            return None
+        return data if data else None
+
+    def drop(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+
+    def close(self) -> None:
+        self.drop()
+        self.server.close()
+
+
+class _Udp:
+    """PX4 binds UDP 14560+N and answers the source of our first datagram (px4-sitl-notes §1)."""
+
+    def __init__(self, host: str, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, 0))
+        self.sock.setblocking(False)
+        self.peer = (host, port)
+        self.conn = self.sock
+
+    def describe(self) -> str:
+        return (f"udp://{self.peer[0]}:{self.peer[1]} (we send first; PX4: simulator_mavlink start -u "
+                f"{self.peer[1]})")
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self.sock.sendto(data, self.peer)
+        except OSError:
+            pass           # PX4 not bound yet: the datagram is lost, as with any UDP simulator
+        return True
+
+    def recv(self, timeout_s: float) -> bytes:
+        if timeout_s > 0:
+            r, _, _ = select.select([self.sock], [], [], timeout_s)
+            if not r:
+                return b""
+        chunks = []
+        while True:
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue    # ICMP port unreachable from an earlier datagram
+            chunks.append(data)
+        return b"".join(chunks)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class Px4Link:
+    """The PX4 side of the daemon loop (see the module docstring for the protocol)."""
+
+    paces_itself = False
+
+    def __init__(self, airframe: Airframe, *, instance: int = 0, udp: bool = False, host: str = "127.0.0.1",
+                 port: int | None = None, home: Home | None = None, sensor_config: SensorConfig = SensorConfig(),
+                 step_us: int = DEFAULT_STEP_US, lockstep_timeout_s: float = 0.05,
+                 utc_start_us: int | None = None, log=print):
+        if not 0 <= instance <= 100:
+            raise ValueError(f"instance {instance}: expected 0..100")
+        if step_us <= 0:
+            raise ValueError(f"step_us {step_us}: expected a positive number of microseconds")
+        if "px4" not in airframe.sections:
+            raise ValueError(f"{airframe.path}: no [px4] section (motor_channels, servo_channels)")
+        self.airframe = airframe
+        self.home = home or Home.from_env()
+        self.step_us = int(step_us)
+        self.lockstep_timeout_s = float(lockstep_timeout_s)
+        self.log = log
+        self.udp = udp
+        self.sensors = SensorSuite(self.home, sensor_config, imu_interval_us=self.step_us)
+        self.actuators = ActuatorMap(airframe)
+        self.stats = LinkStats()
+        self.utc_start_us = int(time.time() * 1e6) if utc_start_us is None else int(utc_start_us)
+        base = UDP_BASE_PORT if udp else TCP_BASE_PORT
+        port = base + instance if port is None else port
+        self.transport = _Udp(host, port) if udp else _Tcp(host, port)
+        self.endpoint = self.transport.describe()
+        self._mav = mavlink.MAVLink(None, srcSystem=SIM_SYSID, srcComponent=SIM_COMPID)
+        self._closed = False
+        self._connected = udp            # UDP: we talk first, from the start
+        self._new_session()
+        self._session_heartbeats = 0
+        self._pending_reset = False
+
+    # -- AutopilotLink -------------------------------------------------------------------------
+    @property
+    def wants_real_time(self) -> bool:
+        """Before lockstep engages, PX4's rcS runs on the wall clock: pace at real time (§2.5)."""
+        return not self._lockstep
+
+    def publish(self, truth: Truth) -> None:
+        for name in ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
+                     "specific_force_frd_m_s2"):
+            if not np.all(np.isfinite(getattr(truth, name))):
+                raise ValueError(f"plant truth {name} is not finite at t = {truth.time_us} us: {getattr(truth, name)}")
+        if not self._connected:
+            return
+        if self._origin_us is None:
+            self._origin_us = truth.time_us - self._first_px4_time_us
+        t = truth.time_us - self._origin_us
+        if t <= self._sent_time_us:
+            raise ValueError(f"PX4 time must increase: {t} us after {self._sent_time_us} us")
+        sample = self.sensors.sample(truth)
+        out = [pack_hil_sensor(self._mav, t, sample)]
+        self.stats.sensor_messages += 1
+        if sample.gps is not None:
+            out.append(pack_hil_gps(self._mav, self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
+            self.stats.gps_messages += 1
+        if self._state_interval_us > 0 and t >= self._next_state_us:
+            out.append(pack_hil_state_quaternion(self._mav, t, truth, self.sensors.projection, self.home))
+            self.stats.state_messages += 1
+            self._next_state_us = max(self._next_state_us + self._state_interval_us, t - self._state_interval_us + 1)
+        self._sent_time_us = t
+        if not self.transport.send(b"".join(out)):
+            self._end_session("PX4 closed the connection")
+
+    def next_step(self) -> StepRequest | None:
+        while not self._closed:
+            if not self._connected:
+                if not self.transport.accept(0.2):
+                    continue
+                self._connected = True
+                self._new_session()
+                self.stats.sessions += 1
+                self.log(f"PX4 connected on {self.endpoint.split(' ')[0]}; plant reset on the ground")
+                return StepRequest(self.actuators.idle(), self.step_us, reset=True)
+            if not self._receive_for_step():
+                continue
+            reset, self._pending_reset = self._pending_reset, False
+            return StepRequest(self._current_commands(), self.step_us, reset=reset)
+        return None
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.transport.close()
+
+    # -- sessions ------------------------------------------------------------------------------
+    def _new_session(self, keep_time: bool = False) -> None:
+        """Fresh lockstep state; PX4 time restarts at one step unless a running PX4 already saw ours."""
+        self._first_px4_time_us = self._sent_time_us + self.step_us if keep_time else self.step_us
+        if not keep_time:
+            self._sent_time_us = 0
+        self._origin_us = None
+        self._lockstep = False
+        self._controls = self.actuators.idle()
+        self._controls_time_us = -1
+        self._answered_time_us = -1
+        self._armed = False
+        self._state_interval_us = DEFAULT_STATE_INTERVAL_US
+        self._next_state_us = 0
+        self._last_rx_wall = time.monotonic()
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.sensors.reset()
+
+    def _end_session(self, why: str) -> None:
+        self._session_heartbeats = 0
+        if self.udp:
+            self.log(f"PX4 gone ({why}); plant reset, still sending to {self.endpoint.split(' ')[0]}")
+            self._new_session()
+            self._pending_reset = True
+        else:
+            self.log(f"PX4 gone ({why}); plant reset, waiting for the next PX4 on {self.endpoint.split(' ')[0]}")
+            self.transport.drop()
+            self._connected = False
+
+    # -- receiving -----------------------------------------------------------------------------
+    def _receive_for_step(self) -> bool:
+        """Read what PX4 sent; in lockstep wait (bounded) for the answer to our last HIL_SENSOR.
+        False when the session ended."""
+        must_wait = self._lockstep and self._sent_time_us > 0
+        deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
+        t0 = time.monotonic()
+        while True:
+            remaining = deadline - time.monotonic() if must_wait else 0.0
+            data = self.transport.recv(max(remaining, 0.0) if must_wait else 0.0)
+            if data is None:
+                self._end_session("PX4 closed the connection")
+                return False
+            if data:
+                self._last_rx_wall = time.monotonic()
+                self._handle_bytes(data)
+                if not self._connected and not self.udp:
+                    return False
+            if not must_wait or self._answered_time_us >= self._sent_time_us:
+                break
+            if remaining <= 0.0:
+                self.stats.lockstep_timeouts += 1
+                if self.stats.lockstep_timeouts in (1, 10, 100) or self.stats.lockstep_timeouts % 1000 == 0:
+                    self.log(f"lockstep: no HIL_ACTUATOR_CONTROLS for t = {self._sent_time_us} us within "
+                             f"{self.lockstep_timeout_s * 1e3:.0f} ms, stepping on the previous controls "
+                             f"({self.stats.lockstep_timeouts} so far)")
+                break
+        if must_wait:
+            self.stats.wait_s += time.monotonic() - t0
+        if self.udp and self._lockstep and time.monotonic() - self._last_rx_wall > UDP_PEER_TIMEOUT_S:
+            self._end_session(f"no message for {UDP_PEER_TIMEOUT_S:.0f} s")
+            return True           # UDP keeps streaming; the reset is pending
+        return True
+
+    def _handle_bytes(self, data: bytes) -> None:
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except mavlink.MAVError:
+            self.stats.malformed_frames += 1
+            msgs = []
+        for m in msgs:
+            kind = m.get_type()
+            if kind == "BAD_DATA":
+                self.stats.malformed_frames += 1
+            elif kind == "HIL_ACTUATOR_CONTROLS":
+                self._handle_actuators(m)
+            elif kind == "HEARTBEAT":
+                self.stats.heartbeats += 1
+                self._session_heartbeats += 1
+                if self.udp and self._session_heartbeats > 1:
+                    # PX4 sends one HEARTBEAT when it starts (§1.7): a second one is a restarted PX4,
+                    # which has already seen our time, so it must keep increasing.
+                    self.log("PX4 restarted (new HEARTBEAT); plant reset")
+                    self._new_session(keep_time=True)
+                    self._session_heartbeats = 1
+                    self._pending_reset = True
+                    self.stats.sessions += 1
+                elif self.udp and self.stats.sessions == 0:
+                    self.stats.sessions = 1
+                    self.log(f"PX4 answered on {self.endpoint.split(' ')[0]}")
+            elif kind == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                if int(m.param1) == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                    p2 = m.param2
+                    self._state_interval_us = (DEFAULT_STATE_INTERVAL_US if p2 == 0 else
+                                               -1 if p2 < 0 or not math.isfinite(p2) else max(int(p2), 1))
+                    self._next_state_us = 0
+            else:
+                self.stats.other_messages += 1
+            self.stats.messages_by_type[kind] = self.stats.messages_by_type.get(kind, 0) + 1
+
+    def _handle_actuators(self, m) -> None:
+        self.stats.actuator_messages += 1
+        if m.time_usec < self._answered_time_us:
+            self.stats.stale_actuator_messages += 1
+            return
+        before = self.actuators.non_finite
+        self._controls = self.actuators.decode(m.controls, m.mode)
+        self.stats.non_finite_controls += self.actuators.non_finite - before
+        self._armed = bool(m.mode & MODE_ARMED)
+        self._answered_time_us = m.time_usec
+        self._controls_time_us = self._sent_time_us
+        if not self._lockstep:
+            self._lockstep = True
+            lock = "lockstep" if m.flags & FLAG_LOCKSTEP else "no lockstep flag (non-lockstep PX4 build)"
+            self.log(f"PX4 sent its first HIL_ACTUATOR_CONTROLS at t = {m.time_usec} us ({lock})")
+
+    def _current_commands(self) -> ActuatorCommands:
+        if self._controls_time_us >= 0 and self._sent_time_us - self._controls_time_us > STALE_CONTROLS_US:
+            self.stats.stale_control_stops += 1
+            return self.actuators.idle()
+        return self._controls

@@ -1,0 +1,194 @@
+"""The one daemon loop: plant, autopilot link, wall-clock pacing.
+
+    plant.reset(); link.publish(plant.truth())
+    loop: req = link.next_step(); None -> stop; req.reset -> plant.reset()
+          plant.step(req.commands, req.dt_us); link.publish(plant.truth()); pace unless link.paces_itself
+
+Pacing (PX4, autopilot-protocols.md §1.8 step 4: "the simulator does the wall-clock pacing; PX4 only
+follows sim time"): at real time, at a speed factor (``--speed X``, else ``PX4_SIM_SPEED_FACTOR``,
+which PX4 itself reads only to scale its timeouts, PX4 PR #12010), or not at all (``--fast``: as fast
+as the autopilot answers in lockstep). While the link has no lockstep partner yet
+(``link.wants_real_time``) the loop paces at real time whatever the setting: PX4's start-up scripts run
+on the wall clock (px4-sitl-notes.md §2.5). A link that paces itself (ArduPilot, which paces to its
+own ``--speedup``, §2.4) is never slowed down.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
+
+
+def speed_from_env(env=None) -> float:
+    """PX4_SIM_SPEED_FACTOR (default 1); a bad value is an error, not a silent 1."""
+    env = os.environ if env is None else env
+    raw = env.get("PX4_SIM_SPEED_FACTOR", "").strip()
+    if not raw:
+        return 1.0
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"PX4_SIM_SPEED_FACTOR={raw!r}: expected a positive number") from None
+    check_speed(value, "PX4_SIM_SPEED_FACTOR")
+    return value
+
+
+def check_speed(value: float, name: str = "--speed") -> None:
+    if not (value > 0 and value < 1e4):
+        raise ValueError(f"{name} {value!r}: expected a positive speed factor below 10000")
+
+
+class Pacer:
+    """Keeps sim time at ``speed`` times the wall clock (``speed=None``: no pacing)."""
+
+    MAX_LAG_S = 0.5      # further behind than this: re-anchor instead of running flat out to catch up
+
+    def __init__(self, speed: float | None, clock=time.monotonic, sleep=time.sleep):
+        self.speed = speed
+        self.clock, self.sleep = clock, sleep
+        self._anchor: tuple[float, int, float | None] | None = None
+        self.overruns = 0
+
+    def pace(self, sim_us: int, real_time: bool = False) -> None:
+        speed = 1.0 if real_time else self.speed
+        if speed is None:
+            self._anchor = None
+            return
+        now = self.clock()
+        if self._anchor is None or self._anchor[2] != speed or sim_us < self._anchor[1]:
+            self._anchor = (now, sim_us, speed)
+            return
+        wall0, sim0, _ = self._anchor
+        delay = wall0 + (sim_us - sim0) * 1e-6 / speed - now
+        if delay > 0:
+            self.sleep(delay)
+        elif delay < -self.MAX_LAG_S:
+            self.overruns += 1
+            self._anchor = (now, sim_us, speed)
+
+
+@dataclass
+class LoopStats:
+    steps: int = 0
+    resets: int = 0
+    wall_s: float = 0.0
+    plant_s: float = 0.0          # wall time inside plant.step
+    sim_us: int = 0
+
+
+def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step=None) -> LoopStats:
+    """The daemon loop (module docstring). Returns when the link shuts down or after max_steps."""
+    stats = LoopStats()
+    t_start = time.perf_counter()
+    plant.reset()
+    link.publish(plant.truth())
+    paces_itself = bool(link.paces_itself)
+    while max_steps is None or stats.steps < max_steps:
+        req = link.next_step()
+        if req is None:
+            break
+        if req.reset:
+            plant.reset()
+            stats.resets += 1
+        t0 = time.perf_counter()
+        plant.step(req.commands, req.dt_us)
+        stats.plant_s += time.perf_counter() - t0
+        truth = plant.truth()
+        link.publish(truth)
+        stats.steps += 1
+        stats.sim_us = truth.time_us
+        if on_step is not None:
+            on_step(truth)
+        if not paces_itself:
+            pacer.pace(truth.time_us, real_time=bool(getattr(link, "wants_real_time", False)))
+    stats.wall_s = time.perf_counter() - t_start
+    return stats
+
+
+def make_link(autopilot: str, airframe, *, instance: int = 0, udp: bool = False, log=print, **kw):
+    """The link for an autopilot name: ``px4`` (this package) or ``ardupilot`` (ardupilot_json)."""
+    if autopilot == "px4":
+        from mavlink_bridge.px4 import Px4Link
+        return Px4Link(airframe, instance=instance, udp=udp, log=log, **kw)
+    if autopilot == "ardupilot":
+        if udp:
+            raise ValueError("--udp is a PX4 option; ArduPilot's JSON link is always UDP")
+        from mavlink_bridge import ardupilot_json
+        return ardupilot_json.make_link(airframe, instance=instance, log=log, **kw)
+    raise ValueError(f"unknown autopilot {autopilot!r}: expected px4 or ardupilot")
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--airframe", required=True, help="airframe file or shipped name (tricopter, quad_x, ...)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--instance", type=int, default=0, help="vehicle instance N: TCP 4560+N (PX4), UDP 9002+10N (AP)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=None,
+                      help="speed factor against the wall clock (default PX4_SIM_SPEED_FACTOR or 1)")
+    pace.add_argument("--fast", action="store_true", help="no pacing: as fast as the autopilot answers")
+    p.add_argument("--udp", action="store_true",
+                   help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
+    p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``sitl run``: serve one autopilot until interrupted. Returns the exit code."""
+    from sitl.plant import Plant
+    from sitl.sensors import Home
+
+    try:
+        airframe = load_airframe(resolve_airframe_path(args.airframe))
+        speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
+        if speed is not None:
+            check_speed(speed)
+        home = Home.from_env()
+        plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+        kw = {"home": home} if args.autopilot == "px4" else {}
+        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+    except (AirframeError, ValueError, OSError) as e:
+        print(f"sitl run: {e}", file=sys.stderr)
+        return 2
+    pace = "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time"
+    _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
+         f"{getattr(link, 'endpoint', '?')}")
+    stop = threading.Event()
+
+    def _stop(signum, frame):
+        stop.set()
+        link.close()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _stop)
+    try:
+        stats = run_loop(plant, link, Pacer(speed))
+    except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
+        if stop.is_set():
+            return 0
+        _log(f"stopped: {type(e).__name__}: {e}")
+        link.close()
+        return 1
+    finally:
+        link.close()
+    _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s")
+    return 0
+
+
+def _log(text: str) -> None:
+    print(f"sitl: {text}", flush=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitl.daemon", description="run the simulator daemon")
+    add_run_arguments(p)
+    return run_command(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
