@@ -60,6 +60,7 @@ def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
         run_steps(n, *args())
         elapsed = time.perf_counter() - t0
     steps_per_s = n / elapsed
+    plant.step(cmd, STEP_US)        # compile the Python-level entry before timing it
     m, t0 = max(200, n // 20), time.perf_counter()
     for _ in range(m):
         plant.step(cmd, STEP_US)

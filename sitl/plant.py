@@ -82,7 +82,7 @@ def evaluate_derivatives(params: KernelParams, x: np.ndarray, rotor_speed: np.nd
     kernel.derivatives(x, np.asarray(rotor_speed, float),
                        np.zeros(n) if rotor_accel is None else np.asarray(rotor_accel, float),
                        np.asarray(servo_cmd, float), np.asarray(wind_ned, float), float(home_altitude_m),
-                       *params.args(), dx, thrusts, torques, diag)
+                       *params.args(), dx, thrusts, torques, diag, np.empty(kernel.WORK_SIZE))
     return dx, thrusts, torques
 
 
