@@ -111,13 +111,14 @@ class FakePx4:
     def __init__(self, airframe: Airframe, mission: list[Waypoint], *, host: str = "127.0.0.1", port: int = 4560,
                  udp: bool = False, startup_us: int = 80_000, arm_after_us: int = 1_000_000,
                  reach_radius_m: float = 0.4, waypoint_timeout_s: float = 40.0, sysid: int = 1,
-                 controller: ReferenceController | None = None):
+                 controller: ReferenceController | None = None, notify=None):
         self.airframe = airframe
         self.mission = list(mission)
         self.host, self.port, self.udp = host, port, udp
         self.startup_us, self.arm_after_us = startup_us, arm_after_us
         self.reach_radius_m, self.waypoint_timeout_s = reach_radius_m, waypoint_timeout_s
         self.controller = controller or ReferenceController(airframe)
+        self.notify = notify                 # called with each log line as it happens
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
@@ -274,7 +275,10 @@ class FakePx4:
                 and all(f.groups_accepted[k] > 0 for k in GROUPS) and not f.stale)
 
     def _note(self, text: str) -> None:
-        self.flight.log.append(f"{self._sim_s():7.2f} s  {text}")
+        line = f"{self._sim_s():7.2f} s  {text}"
+        self.flight.log.append(line)
+        if self.notify is not None:
+            self.notify(line)
 
     def _step(self, dt_s: float) -> np.ndarray:
         f, t, st = self.flight, self._sim_s(), self._state

@@ -180,6 +180,75 @@ def run_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print) -> dict:
+    """``sitl demo``: the daemon and the fake PX4 (reference controller) over a real TCP socket on
+    127.0.0.1; take off, hover, yaw, fly a square, land. Returns the summary (truth-based errors)."""
+    import numpy as np
+
+    from mavlink_bridge.fake_px4 import FakePx4, demo_mission
+    from mavlink_bridge.px4 import Px4Link
+    from sitl.plant import Plant
+    from sitl.sensors import Home
+
+    airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
+    home = Home.from_env()
+    plant = Plant(airframe, home_altitude_m=home.alt_m)
+    link = Px4Link(airframe, port=port, home=home, log=log)
+    mission = demo_mission() if mission is None else mission
+    track: list = []
+    last_print = [-1.0]
+
+    def on_step(truth):
+        track.append((truth.time_us, truth.position_ned_m.copy(), truth.quaternion_wxyz.copy(),
+                      truth.battery_voltage_v, truth.battery_consumed_mah))
+        t = truth.time_us * 1e-6
+        if t - last_print[0] >= 2.0:
+            last_print[0] = t
+            p = truth.position_ned_m
+            log(f"t {t:6.1f} s  north {p[0]:6.2f}  east {p[1]:6.2f}  up {-p[2]:5.2f} m  "
+                f"battery {truth.battery_voltage_v:5.2f} V")
+
+    result: dict = {}
+
+    def serve():
+        try:
+            result["stats"] = run_loop(plant, link, Pacer(speed), on_step=on_step)
+        except Exception as e:      # reported by the caller
+            result["error"] = e
+            link.close()
+
+    thread = threading.Thread(target=serve, name="sitl-daemon", daemon=True)
+    thread.start()
+    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log)
+    try:
+        flight = fake.run(timeout_s=600.0)
+    finally:
+        link.close()
+        thread.join(10.0)
+    if "error" in result:
+        raise result["error"]
+    times = np.array([t for t, *_ in track])
+    pos = np.array([p for _, p, *_ in track])
+    origin = pos[0]
+    worst = 0.0
+    for hold, wp in zip(flight.holds, [w for w in mission]):
+        t0 = flight.first_sensor_time_us + hold.reached_at_s * 1e6
+        sel = (times >= t0) & (times <= t0 + wp.hold_s * 1e6)
+        if sel.any():
+            worst = max(worst, float(np.max(np.linalg.norm(pos[sel] - origin - np.array(wp.position_ned_m), axis=1))))
+    stats = result.get("stats")
+    return {
+        "airframe": airframe.name, "completed": flight.completed, "waypoints_reached": len(flight.holds),
+        "waypoints": len(mission), "max_altitude_m": float(-(pos[:, 2] - origin[2]).min()),
+        "max_hold_error_m": worst, "flight_time_s": flight.disarmed_at_s - flight.armed_at_s,
+        "final_offset_m": float(np.linalg.norm((pos[-1] - origin)[:2])),
+        "battery_consumed_mah": float(track[-1][4]), "battery_voltage_v": float(track[-1][3]),
+        "steps": stats.steps if stats else 0, "wall_s": stats.wall_s if stats else 0.0,
+        "lockstep_timeouts": link.stats.lockstep_timeouts, "sensor_groups": dict(flight.groups_accepted),
+        "stale_sensors": sorted(flight.stale),
+    }
+
+
 def _log(text: str) -> None:
     print(f"sitl: {text}", flush=True)
 
