@@ -4,4 +4,25 @@ Conventions, stated once for the whole project: world frame NED, body frame FRD,
 quaternion that rotates body vectors into NED, stored (w, x, y, z); SI units everywhere inside.
 Simulation time is an integer count of microseconds. Bridges convert at the edge.
 """
+import hashlib
+import os
+from pathlib import Path
+
 __version__ = "0.1.0"
+
+
+def _numba_cache_dir() -> Path:
+    """A numba cache folder per version of this package's sources.
+
+    numba's cache=True checks only the source file of the function it loads, not the functions it
+    calls from other modules, so a cached kernel would keep an edited frame or propeller model; a
+    folder keyed by the hash of every module here cannot go stale."""
+    digest = hashlib.sha1()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "sitl-multicopter" / f"numba-{digest.hexdigest()[:16]}"
+
+
+os.environ.setdefault("NUMBA_CACHE_DIR", str(_numba_cache_dir()))

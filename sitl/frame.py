@@ -36,7 +36,7 @@ from .propeller import thrust_torque
 from .servo import S_AXIS, S_INERTIA
 
 # layout of one row of the rotor parameter array
-R_POS, R_AXIS, R_SPIN, R_SERVO, R_INERTIA, R_SIZE = 0, 3, 6, 7, 8, 9
+R_POS, R_AXIS, R_SPIN, R_SERVO, R_INERTIA, R_THRUST_SCALE, R_SIZE = 0, 3, 6, 7, 8, 9, 10
 
 
 def build_rotor_params(airframe) -> np.ndarray:
@@ -47,6 +47,7 @@ def build_rotor_params(airframe) -> np.ndarray:
         rows[i, R_SPIN] = r.spin_sign
         rows[i, R_SERVO] = r.tilt_servo
         rows[i, R_INERTIA] = airframe.propeller["rotor_inertia_kg_m2"]
+        rows[i, R_THRUST_SCALE] = 1.0        # < 1 for a damaged propeller (faults.py)
     return rows
 
 
@@ -118,6 +119,7 @@ def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, 
         v_axial = ux * axis[0] + uy * axis[1] + uz * axis[2]
         w = rotor_speed[i]
         t, q = thrust_torque(w, v_axial, rho, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp)
+        t *= row[R_THRUST_SCALE]
         thrusts[i] = t
         torques[i] = q
         fx, fy, fz = t * axis[0], t * axis[1], t * axis[2]

@@ -19,11 +19,13 @@ from . import kernel, propulsion
 from .airframe import Airframe
 from .atmosphere import STANDARD_GRAVITY_M_S2
 from .frame import build_rotor_params
+from .faults import PlantFaults
+from .frame import R_THRUST_SCALE
 from .ground import build_gear_params
 from .propeller import build_propeller
 from .rigid_body import B_DRAG, B_GRAVITY, B_INERTIA, B_KQ, B_MASS, B_SIZE, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL
 from .rotations import dcm_body_to_ned, quaternion_from_euler
-from .servo import build_servo_params
+from .servo import S_RATE, build_servo_params
 from .types import ActuatorCommands, Truth
 
 MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
@@ -130,6 +132,9 @@ class Plant:
         self._thrusts = np.zeros(self.n_rotors)
         self._torques = np.zeros(self.n_rotors)
         self._diag = np.zeros(kernel.D_SIZE)
+        self._servo_rate_limit = self.params.servos[:, S_RATE].copy()
+        self.faults = PlantFaults.none(self.n_rotors, self.n_servos)
+        self._faults_active = False
         self.reset()
 
     def reset(self, state: np.ndarray | None = None) -> None:
@@ -148,6 +153,19 @@ class Plant:
         kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
                                 *self.params.args()[5:], self._load_coef)
         self._refresh_outputs()
+
+    def update_faults(self) -> None:
+        """Apply self.faults (call after changing any of its fields); faults survive reset()."""
+        f = self.faults
+        for name, values in (("propeller_thrust_scale", f.propeller_thrust_scale), ("motor_efficiency", f.motor_efficiency),
+                             ("servo_rate_scale", f.servo_rate_scale)):
+            if not np.all(np.isfinite(values)) or np.any(values < 0) or np.any(values > 1):
+                raise ValueError(f"fault {name} must be in [0, 1], got {values}")
+        self.params.rotors[:, R_THRUST_SCALE] = f.propeller_thrust_scale
+        self.params.servos[:self.n_servos, S_RATE] = self._servo_rate_limit[:self.n_servos] * np.maximum(
+            f.servo_rate_scale, 1e-3)
+        self._faults_active = bool(np.any(f.motor_failed) or np.any(f.motor_efficiency != 1.0)
+                                   or np.any(~np.isnan(f.servo_jam_rad)))
 
     def set_wind(self, wind_ned_m_s) -> None:
         w = np.asarray(wind_ned_m_s, float)
@@ -171,6 +189,10 @@ class Plant:
                              f"got {rotor_cmd.shape} and {servo_cmd.shape}")
         if not (np.all(np.isfinite(rotor_cmd)) and np.all(np.isfinite(servo_cmd))):
             raise ValueError(f"non-finite actuator command: rotors {rotor_cmd}, servos {servo_cmd}")
+        if self._faults_active:
+            if self.fidelity != "mechanical":
+                rotor_cmd = self.faults.rotor_command(rotor_cmd)
+            servo_cmd = self.faults.servo_command(servo_cmd)
         dt = dt_us * 1e-6
         n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
         saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
