@@ -1,0 +1,38 @@
+"""The machine-readable interface of `sitl trim --json` and `sitl bench --json` (a real subprocess)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def sitl(*args):
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", *args], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_trim_json_of_the_tricopter():
+    d = sitl("trim", "--airframe", "tricopter", "--json")
+    assert d["airframe"] == "tricopter"
+    assert len(d["rotor_speeds_rad_s"]) == 3 and len(d["throttles"]) == 3
+    assert all(0.0 < t < 1.0 for t in d["throttles"])
+    assert 0.0 < d["tail_tilt_rad"] < 0.2
+    assert all(len(e) == 2 for e in d["eigenvalues"]) and len(d["eigenvalues"]) == 14
+    assert d["unstable_modes"] == sum(1 for re, _ in d["eigenvalues"] if re > 1e-6)
+    assert d["max_state_derivative"] < 1e-9
+
+
+def test_trim_json_of_a_quad_has_no_tilt():
+    d = sitl("trim", "--airframe", "quad_x", "--json")
+    assert "tail_tilt_rad" not in d and len(d["rotor_speeds_rad_s"]) == 4
+    assert max(d["rotor_speeds_rad_s"]) - min(d["rotor_speeds_rad_s"]) < 1e-6
+
+
+def test_bench_json_lists_each_fidelity_of_the_airframe():
+    rows = sitl("bench", "--airframe", "quad_x", "--seconds", "0.02", "--json")
+    levels = {r["fidelity"] for r in rows}
+    assert {"mechanical", "first_order"} <= levels
+    for r in rows:
+        assert r["airframe"] == "quad_x" and r["steps_per_s"] > 0
+        assert abs(r["real_time_factor"] - r["steps_per_s"] / 250.0) < 0.1
