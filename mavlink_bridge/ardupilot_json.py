@@ -36,7 +36,7 @@ from sitl.types import ActuatorCommands, Truth
 
 from .link import StepRequest
 
-log = logging.getLogger(__name__)
+_logger = logging.getLogger(__name__)
 
 BASE_PORT = 9002                 # SIM_OUT_PORT; -I N adds 10 N (SITL_cmdline.cpp case 'I')
 MAGIC_16, MAGIC_32 = 18458, 29569
@@ -192,7 +192,8 @@ class LinkStats:
 class _RateLimitedWarning:
     """At most one log line per reason every WARN_INTERVAL_S, with the count since the last line."""
 
-    def __init__(self, interval_s: float = WARN_INTERVAL_S):
+    def __init__(self, say, interval_s: float = WARN_INTERVAL_S):
+        self.say = say
         self.interval_s = interval_s
         self._last: dict[str, float] = {}
         self._pending: dict[str, int] = {}
@@ -202,7 +203,7 @@ class _RateLimitedWarning:
         self._pending[reason] = self._pending.get(reason, 0) + 1
         if now - self._last.get(reason, -math.inf) >= self.interval_s:
             n = self._pending.pop(reason)
-            log.warning("%s%s", message, f" ({n} such packets since the last warning)" if n > 1 else "")
+            self.say(message + (f" ({n} such events since the last warning)" if n > 1 else ""))
             self._last[reason] = now
 
 
@@ -218,13 +219,14 @@ class ArduPilotJsonLink:
     paces_itself = True
 
     def __init__(self, airframe: Airframe, host: str = "127.0.0.1", port: int = BASE_PORT, *,
-                 send_rpm: bool = True, idle_timeout_s: float | None = None):
+                 send_rpm: bool = True, idle_timeout_s: float | None = None, log=None):
         self.airframe = airframe
         self.decoder = OutputDecoder(ardupilot_outputs(airframe))
         self.send_rpm = send_rpm
         self.idle_timeout_s = idle_timeout_s
         self.stats = LinkStats()
-        self._warn = _RateLimitedWarning()
+        self._say = log or _logger.info
+        self._warn = _RateLimitedWarning(log or _logger.warning)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -233,6 +235,7 @@ class ArduPilotJsonLink:
             raise OSError(e.errno, f"cannot bind UDP {host}:{port} for ArduPilot's servo packets: {e.strerror} "
                                    "(another simulator on this instance? use another --instance)") from None
         self.address = self._sock.getsockname()
+        self.endpoint = f"udp:{self.address[0]}:{self.address[1]}"
         self._closed = False
         self._peer: tuple | None = None          # sender of the frame being answered
         self._last_frame: int | None = None      # frame_count of the last frame stepped
@@ -240,7 +243,7 @@ class ArduPilotJsonLink:
         self._rate_hz: int | None = None
         self._steps_at_rate = 0                  # steps since the last rate change / reset, for exact dt
         self._reply_pending = False
-        log.info("ArduPilot JSON link listening on UDP %s:%d", *self.address)
+
 
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:
@@ -258,16 +261,19 @@ class ArduPilotJsonLink:
         while not self._closed:
             try:
                 ready, _, _ = select.select([self._sock], [], [], POLL_S)
+                data, addr = self._sock.recvfrom(4096) if ready else (None, None)
+            except ConnectionRefusedError:  # ICMP port unreachable after a reply to a vanished ArduPilot
+                self._warn("unreachable", "the last ArduPilot to send a servo packet is gone (port unreachable)")
+                continue
             except (OSError, ValueError):
-                if self._closed:
+                if self._closed:            # closed from another thread (signal handler, test)
                     return None
                 raise
-            if not ready:
+            if data is None:
                 if self.idle_timeout_s is not None and time.monotonic() - last_rx > self.idle_timeout_s:
-                    log.info("no servo packet for %.1f s: shutting down the ArduPilot link", self.idle_timeout_s)
+                    self._say(f"no servo packet for {self.idle_timeout_s:g} s: shutting down the ArduPilot link")
                     return None
                 continue
-            data, addr = self._sock.recvfrom(4096)
             last_rx = time.monotonic()
             request = self._handle(data, addr)
             if request is not None:
@@ -303,8 +309,8 @@ class ArduPilotJsonLink:
             if pkt.frame_count < self._last_frame:
                 reset = True
                 self.stats.resets += 1
-                log.warning("ArduPilot restarted (frame_count %d after %d, from %s:%d): resetting the plant "
-                            "to rest on the ground", pkt.frame_count, self._last_frame, addr[0], addr[1])
+                self._say(f"ArduPilot restarted (frame_count {pkt.frame_count} after {self._last_frame}, from "
+                          f"{addr[0]}:{addr[1]}): resetting the plant to rest on the ground")
                 self.decoder.reset()
                 commands = self.decoder.decode(pkt.pwm_us)
                 self._steps_at_rate = 0
@@ -312,7 +318,7 @@ class ArduPilotJsonLink:
                 self.stats.skipped_frames += pkt.frame_count - self._last_frame - 1
         if pkt.frame_rate_hz != self._rate_hz:
             if self._rate_hz is not None:
-                log.info("ArduPilot frame rate %d Hz -> %d Hz", self._rate_hz, pkt.frame_rate_hz)
+                self._say(f"ArduPilot frame rate {self._rate_hz} Hz -> {pkt.frame_rate_hz} Hz")
             self._rate_hz = pkt.frame_rate_hz
             self._steps_at_rate = 0
         self._last_frame = pkt.frame_count
@@ -341,3 +347,9 @@ class ArduPilotJsonLink:
             self._sock.sendto(payload, self._peer)
         except OSError as e:      # e.g. ICMP port unreachable from a vanished ArduPilot
             self._warn("send", f"could not send the JSON reply to {self._peer[0]}:{self._peer[1]}: {e}")
+
+
+def make_link(airframe: Airframe, *, instance: int = 0, host: str = "127.0.0.1", port: int | None = None,
+              log=None, **kw) -> ArduPilotJsonLink:
+    """The link ``sitl run --autopilot ardupilot --instance N`` uses: UDP host:9002 + 10 N."""
+    return ArduPilotJsonLink(airframe, host, ardupilot_port(instance) if port is None else port, log=log, **kw)

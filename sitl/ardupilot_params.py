@@ -170,3 +170,173 @@ def ardupilot_outputs(airframe: Airframe) -> ArduPilotOutputs:
         servo_pwm_min_us=servo_lists["servo_pwm_min_us"], servo_pwm_trim_us=servo_lists["servo_pwm_trim_us"],
         servo_pwm_max_us=servo_lists["servo_pwm_max_us"], servo_reversed=servo_lists["servo_reversed"],
         yaw_servo_angle_rad=math.radians(yaw_angle) if yaw_angle is not None else 0.0, servo_sign=tuple(signs))
+
+
+# --- the parameter file -------------------------------------------------------------------------
+# ArduCopter's defaults for the motor range (AP_MotorsMulticopter var_info; notes section 4)
+SPIN_ARM, SPIN_MIN, SPIN_MAX = 0.10, 0.15, 0.95
+SPIN_MARGIN = 0.03          # MOT_SPIN_MIN guidance: the throttle where the rotors start, plus 0.03
+PARM_DIR = Path(__file__).resolve().parent.parent / "ardupilot"
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    value: float
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class ThrustCurve:
+    """Static thrust against throttle of one rotor, with ArduPilot's fit of it.
+
+    ArduPilot linearises thrust = (1 - e) a + e a^2 over a = (throttle - spin_min) / (spin_max - spin_min)
+    (MOT_THST_EXPO = e, AP_Motors_Thrust_Linearization); MOT_THST_HOVER is the thrust fraction of the
+    hover (a number in thrust space, learned in flight from this start value).
+    """
+
+    throttle: np.ndarray
+    thrust_n: np.ndarray
+    start_throttle: float       # lowest throttle with thrust (the rotor's dead band)
+    spin_min: float
+    expo: float
+    hover_thrust: float
+    hover_throttle: float
+
+
+def static_thrust(airframe: Airframe, throttles) -> np.ndarray:
+    """Total static thrust (N) of the rotors at each throttle, in steady state, out of ground effect:
+    bisection on the rotor speed whose steady throttle (propulsion.steady_throttle) is the one asked."""
+    from . import propulsion
+    from .plant import KernelParams, evaluate_derivatives
+    from .trim import hover_state
+    params = KernelParams.from_airframe(airframe)
+    model = propulsion.build_propulsion(airframe)
+    n, m = len(airframe.rotors), len(airframe.servos)
+    x = hover_state(airframe, np.zeros(m), 0.0, 0.0)
+    out = []
+    for u in throttles:
+        lo, hi = 0.0, 20000.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            _, _, torques = evaluate_derivatives(params, x, np.full(n, mid), np.zeros(m))
+            try:
+                below = np.max(propulsion.steady_throttle(model, airframe, np.full(n, mid), torques)) < u
+            except ValueError:      # a speed the battery cannot drive: above full throttle
+                below = False
+            if below:
+                lo = mid
+            else:
+                hi = mid
+        _, thrusts, _ = evaluate_derivatives(params, x, np.full(n, lo), np.zeros(m))
+        out.append(float(thrusts.sum()))
+    return np.array(out)
+
+
+def thrust_curve(airframe: Airframe, points: int = 81) -> ThrustCurve:
+    from .trim import find_hover
+    u = np.linspace(0.0, 1.0, points)
+    t = static_thrust(airframe, u)
+    started = u[t > 1e-9 * t[-1]]
+    start = float(started[0]) if len(started) else 0.0
+    spin_min = max(SPIN_MIN, round(start + SPIN_MARGIN, 2))
+    t_lo, t_hi = np.interp(spin_min, u, t), np.interp(SPIN_MAX, u, t)
+    inside = (u >= spin_min) & (u <= SPIN_MAX)
+    a = (u[inside] - spin_min) / (SPIN_MAX - spin_min)
+    y = (t[inside] - t_lo) / (t_hi - t_lo)
+    # least squares of y - a = e (a^2 - a)
+    basis = a * a - a
+    expo = float(np.clip(np.dot(basis, y - a) / np.dot(basis, basis), 0.0, 1.0))
+    hover_u = float(np.mean(find_hover(airframe).throttles))
+    a_h = (hover_u - spin_min) / (SPIN_MAX - spin_min)
+    hover_t = (1.0 - expo) * a_h + expo * a_h * a_h
+    return ThrustCurve(u, t, start, spin_min, round(expo, 3), round(float(hover_t), 3), hover_u)
+
+
+def rest_battery_voltage(airframe: Airframe) -> float:
+    """Terminal voltage of the plant's battery at rest, full (NaN when its fidelity has no battery)."""
+    from .plant import Plant
+    return Plant(airframe).truth().battery_voltage_v
+
+
+def generate_params(airframe: Airframe) -> list[Param]:
+    """ArduCopter parameters for the airframe, meant to be loaded after ArduPilot's own SITL defaults
+    (``--defaults copter.parm,<ours>``): frame, outputs, motor range and thrust curve, tail servo,
+    battery. Attitude gains stay ArduCopter's defaults (its SITL tuning for a 1-2 kg copter)."""
+    o = ardupilot_outputs(airframe)
+    p: list[Param] = [
+        Param("FRAME_CLASS", o.frame_class, FRAME_NAMES[(o.frame_class, 0 if o.is_tricopter else o.frame_type)]),
+        Param("FRAME_TYPE", o.frame_type),
+    ]
+    functions = {ch: MOTOR_FUNCTION_BASE + ch for ch in o.motor_channels}
+    for j, ch in enumerate(o.servo_channels):
+        functions[ch] = MOTOR_FUNCTION_BASE + TRI_YAW_CHANNEL       # 39: the tricopter yaw servo
+    names = {ch: f"rotor {r.name}" for r, ch in zip(airframe.rotors, o.motor_channels)}
+    names.update({ch: f"servo {s.name}" for s, ch in zip(airframe.servos, o.servo_channels)})
+    for ch in range(1, max(8, max(functions)) + 1):
+        p.append(Param(f"SERVO{ch}_FUNCTION", functions.get(ch, 0), names.get(ch, "")))
+    for j, ch in enumerate(o.servo_channels):
+        p += [Param(f"SERVO{ch}_MIN", o.servo_pwm_min_us[j]), Param(f"SERVO{ch}_TRIM", o.servo_pwm_trim_us[j]),
+              Param(f"SERVO{ch}_MAX", o.servo_pwm_max_us[j]), Param(f"SERVO{ch}_REVERSED", o.servo_reversed[j])]
+    if o.is_tricopter:
+        p += [Param("MOT_YAW_SV_ANGLE", round(math.degrees(o.yaw_servo_angle_rad), 3),
+                    "tail tilt at SERVO7_MAX (deg)"),
+              Param("ATC_RAT_YAW_FLTE", 5.0, "as ArduPilot's copter-tri.parm")]
+    curve = thrust_curve(airframe)
+    p += [
+        Param("MOT_PWM_TYPE", 0, "normal PWM"),
+        Param("MOT_PWM_MIN", o.motor_pwm_min_us), Param("MOT_PWM_MAX", o.motor_pwm_max_us),
+        Param("MOT_SPIN_ARM", round(max(SPIN_ARM, curve.spin_min - 0.05), 2)),
+        Param("MOT_SPIN_MIN", curve.spin_min, f"rotors start at throttle {curve.start_throttle:.3f}"),
+        Param("MOT_SPIN_MAX", SPIN_MAX),
+        Param("MOT_THST_EXPO", curve.expo, "least-squares fit of the plant's static thrust curve"),
+        Param("MOT_THST_HOVER", curve.hover_thrust, f"hover trim throttle {curve.hover_throttle:.4f}"),
+        Param("MOT_HOVER_LEARN", 2, "learn and save the hover thrust"),
+    ]
+    volts = rest_battery_voltage(airframe)
+    p += [Param("BATT_MONITOR", 4, "analogue voltage and current, which SITL feeds from the JSON battery"),
+          Param("BATT_VOLT_MULT", 10.1, "SITL's power-brick model (V/10.1 on the pin)"),
+          Param("BATT_AMP_PERVLT", 17.0, "SITL's power-brick model (I/17 on the pin)")]
+    if math.isnan(volts):
+        p += [Param("MOT_BAT_VOLT_MAX", 0, f"fidelity {airframe.fidelity} has no battery: no voltage compensation"),
+              Param("MOT_BAT_VOLT_MIN", 0)]
+    else:
+        cells = max(1, round(volts / 4.2))
+        p += [Param("SIM_BATT_VOLTAGE", round(volts, 3), "for SITL versions that ignore the JSON battery"),
+              Param("MOT_BAT_VOLT_MAX", round(4.2 * cells, 2), f"{cells} cells, 4.2 V each"),
+              Param("MOT_BAT_VOLT_MIN", round(3.3 * cells, 2), f"{cells} cells, 3.3 V each")]
+    return p
+
+
+def _value_text(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:.6g}"
+
+
+def format_parm(airframe: Airframe, params: list[Param]) -> str:
+    """The file ArduPilot reads (``NAME value`` lines; ``#`` starts a comment line, AP_Param::parse_param_line)."""
+    lines = [f"# ArduCopter parameters for the {airframe.name} airframe (airframes/{Path(airframe.path).name}).",
+             "# Generated by `sitl ardupilot-params --write`; do not edit: change the airframe file instead.",
+             "# Load after ArduPilot's SITL defaults: --defaults $AP/Tools/autotest/default_params/copter.parm,<this file>",
+             f"# Thrust curve and hover computed with the airframe's propulsion fidelity ({airframe.fidelity})."]
+    for prm in params:
+        if prm.why:
+            lines.append(f"# {prm.why}")
+        lines.append(f"{prm.name} {_value_text(prm.value)}")
+    return "\n".join(lines) + "\n"
+
+
+def parm_path(airframe: Airframe) -> Path:
+    return PARM_DIR / f"{Path(airframe.path).stem}.parm"
+
+
+def read_parm(text: str) -> dict[str, float]:
+    """Parse a parameter file as ArduPilot does (AP_Param::parse_param_line): ``#`` lines are comments,
+    name and value are split at blanks, commas, ``=`` or tabs."""
+    out: dict[str, float] = {}
+    for line in text.splitlines():
+        if line.startswith("#"):
+            continue
+        tokens = line.replace(",", " ").replace("=", " ").split()
+        if len(tokens) >= 2:
+            out[tokens[0]] = float(tokens[1])
+    return out

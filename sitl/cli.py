@@ -121,11 +121,57 @@ def add_bench(sub) -> None:
     p.set_defaults(func=cmd_bench)
 
 
+# --- sitl ardupilot-params ----------------------------------------------------------------------
+def cmd_ardupilot_params(args) -> int:
+    """Generate ArduPilot parameter files from the airframes (sitl/ardupilot_params.py)."""
+    from .airframe import shipped_airframes
+    from .ardupilot_params import format_parm, generate_params, parm_path, read_parm
+    names = args.airframe or [p.stem for p in shipped_airframes()]
+    status = 0
+    for name in names:
+        try:
+            a = load_airframe(resolve_airframe_path(name))
+            text = format_parm(a, generate_params(a))
+        except AirframeError as e:
+            print(f"not flyable with ArduPilot: {e}", file=sys.stderr)
+            status = 1 if args.airframe or args.strict else status
+            continue
+        path = parm_path(a)
+        if args.check:
+            old = read_parm(path.read_text()) if path.exists() else {}
+            new = read_parm(text)
+            diff = sorted(k for k in old.keys() | new.keys()
+                          if k not in old or k not in new or abs(old[k] - new[k]) > 1e-3 * max(1.0, abs(new[k])))
+            if diff:
+                print(f"{path}: out of date ({', '.join(diff)}); run `sitl ardupilot-params --write`", file=sys.stderr)
+                status = 1
+            else:
+                print(f"{path}: up to date")
+        elif args.write:
+            path.parent.mkdir(exist_ok=True)
+            path.write_text(text)
+            print(f"wrote {path}")
+        else:
+            print(text, end="")
+    return status
+
+
+def add_ardupilot_params(sub) -> None:
+    p = sub.add_parser("ardupilot-params", help="ArduPilot parameter files generated from the airframes")
+    p.add_argument("airframe", nargs="*", help="airframe files or shipped names (default: every shipped one)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--write", action="store_true", help="write ardupilot/<airframe>.parm")
+    mode.add_argument("--check", action="store_true", help="fail if a shipped .parm differs from the airframe")
+    p.add_argument("--strict", action="store_true", help="also fail on shipped airframes ArduPilot cannot fly")
+    p.set_defaults(func=cmd_ardupilot_params)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (add_airframe, add_trim, add_bench):
         add(sub)
+    add_ardupilot_params(sub)
     return parser
 
 
