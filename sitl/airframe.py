@@ -124,6 +124,52 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "throttle_to_speed_slope_rad_s": Key("float", required=False, low=0.0, high=1e5, doc="C_R"),
         "throttle_to_speed_offset_rad_s": Key("float", required=False, low=-1e5, high=1e5, doc="w_b"),
         "time_constant_s": Key("float", required=False, low=1e-4, high=10.0, doc="T_m"),
+        "drive_efficiency": Key("float", required=False, low=0.05, high=1.0,
+                                doc="first_order: shaft power / battery power of one motor and ESC"),
+        # averaged / switching (propulsion.py): numerical sub-steps of the electrical plant
+        "electrical_substep_s": Key("float", required=False, low=1e-7, high=1e-3, default=2e-5,
+                                    doc="switching: longest sub-step while a commutation is in progress"),
+        "averaged_substep_s": Key("float", required=False, low=1e-6, high=1e-2, default=1e-3,
+                                  doc="averaged: sub-step of the sector-averaged motors and battery"),
+    },
+    # BLDC motor, seed 1 eq. 22-32 (bldc_motor.py); required by fidelity averaged and switching
+    "motor": {
+        "phase_to_phase_resistance_ohm": Key("float", low=1e-4, high=100.0,
+                                             doc="R of seed 1 eq. 22 (R_a + R_b), between two motor leads"),
+        "phase_to_phase_inductance_h": Key("float", low=1e-7, high=1.0, doc="L of seed 1 eq. 22 (L_a + L_b)"),
+        "back_emf_constant_v_s_rad": Key("float", low=1e-5, high=10.0,
+                                         doc="k_e of seed 1 eq. 26 per phase (= k_i of eq. 29 in SI); "
+                                             "KV = 60 / (2 pi 2 k_e) rpm/V"),
+        "pole_count": Key("int", low=2, high=100, doc="P of seed 1 eq. 30-31 (magnet poles, even)"),
+        "viscous_damping_n_m_s_rad": Key("float", low=0.0, high=1.0, doc="B of seed 1 eq. 25"),
+        "friction_torque_n_m": Key("float", low=0.0, high=10.0, doc="Coulomb friction / no-load loss torque"),
+        "source": Key("str", required=False, default="", doc="where the numbers come from"),
+    },
+    # ESC (esc.py): throttle to duty; all keys have defaults (an ideal, linear ESC)
+    "esc": {
+        "throttle_dead_band": Key("float", required=False, low=0.0, high=0.5, default=0.0,
+                                  doc="throttle at or below which the ESC is off (all switches open)"),
+        "min_duty": Key("float", required=False, low=0.0, high=1.0, default=0.0,
+                        doc="PWM duty just above the dead band"),
+        "max_duty": Key("float", required=False, low=0.0, high=1.0, default=1.0, doc="PWM duty at throttle 1"),
+        "duty_slew_per_s": Key("float", required=False, low=0.0, high=1e6, default=0.0,
+                               doc="ramp: largest duty change per second (0 = no ramp)"),
+        "timing_advance_deg": Key("float", required=False, low=0.0, high=30.0, default=0.0,
+                                  doc="commutation advance, electrical degrees"),
+        "source": Key("str", required=False, default=""),
+    },
+    # Li-Po battery, seed 1 eq. 38-43 (battery.py)
+    "battery": {
+        "cells_in_series": Key("int", low=1, high=24),
+        "cells_in_parallel": Key("int", required=False, low=1, high=20, default=1),
+        "capacity_mah": Key("float", low=1.0, high=1e6, doc="pack capacity as labelled (C of seed 1 eq. 38)"),
+        "cell_ocv_soc": Key("floats", low=0.0, high=1.0, doc="SOC grid of the open-circuit voltage table"),
+        "cell_ocv_v": Key("floats", low=2.0, high=4.5, doc="E(SOC) of one cell (seed 1 eq. 39), V"),
+        "cell_series_resistance_ohm": Key("float", low=0.0, high=10.0, doc="R_S of one cell (seed 1 eq. 39)"),
+        "cell_transient_resistance_ohm": Key("float", low=0.0, high=10.0, doc="R_T of one cell (seed 1 eq. 40)"),
+        "cell_transient_capacitance_f": Key("float", low=0.0, high=1e7, doc="C_T of one cell (seed 1 eq. 40)"),
+        "initial_soc": Key("float", required=False, low=0.0, high=1.0, default=1.0),
+        "source": Key("str", required=False, default="", doc="where the numbers come from"),
     },
     "landing_gear": {
         "contact_points_m": Key("points", doc="FRD body positions of the feet"),
@@ -159,7 +205,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
 }
 ARRAY_SECTIONS = {"rotor", "servo"}
-OPTIONAL_SECTIONS = {"servo", "px4", "ardupilot"}
+OPTIONAL_SECTIONS = {"servo", "px4", "ardupilot", "motor", "esc"}
 
 
 def _check_value(key: Key, value: Any) -> str | None:
@@ -319,7 +365,32 @@ def _cross_checks(sec: dict, problems: list[str]) -> None:
         for k in ("throttle_to_speed_slope_rad_s", "throttle_to_speed_offset_rad_s", "time_constant_s"):
             if pro.get(k) is None:
                 problems.append(f"propulsion.{k}: missing, required when fidelity = 'first_order'")
+        if pro.get("drive_efficiency") is None:
+            problems.append("propulsion.drive_efficiency: missing, required when fidelity = 'first_order' "
+                            "(battery power = shaft power / drive_efficiency)")
+    if pro.get("fidelity") in ("averaged", "switching") and "motor" not in sec:
+        problems.append(f"[motor]: missing section, required when propulsion.fidelity = '{pro['fidelity']}'")
+    mot = sec.get("motor", {})
+    if mot.get("pole_count", 2) % 2:
+        problems.append(f"motor.pole_count: expected an even number of magnet poles, got {mot['pole_count']}")
+    esc = sec.get("esc", {})
+    if esc and esc.get("min_duty", 0.0) >= esc.get("max_duty", 1.0):
+        problems.append(f"esc.max_duty: expected more than esc.min_duty = {esc['min_duty']}")
+    bat = sec.get("battery", {})
+    soc, ocv = bat.get("cell_ocv_soc"), bat.get("cell_ocv_v")
+    if soc is not None and ocv is not None:
+        if len(soc) != len(ocv) or len(soc) < 2:
+            problems.append(f"battery.cell_ocv_v: expected one voltage per cell_ocv_soc point "
+                            f"(at least 2), got {len(ocv)} for {len(soc)}")
+        if any(b <= a for a, b in zip(soc, soc[1:])):
+            problems.append("battery.cell_ocv_soc: expected strictly increasing values")
+        if any(b < a for a, b in zip(ocv, ocv[1:])):
+            problems.append("battery.cell_ocv_v: expected values that do not fall as the SOC rises")
+    if bat and bat.get("cell_transient_resistance_ohm", 0.0) > 0.0 and bat.get("cell_transient_capacitance_f") == 0.0:
+        problems.append("battery.cell_transient_capacitance_f: expected > 0 when cell_transient_resistance_ohm > 0")
     servo_names = [s.get("name") for s in sec.get("servo", [])]
+    if len(servo_names) > 8:
+        problems.append(f"[[servo]]: expected at most 8 servos, got {len(servo_names)}")
     for i, s in enumerate(sec.get("servo", [])):
         if "min_rad" in s and "max_rad" in s and s["min_rad"] >= s["max_rad"]:
             problems.append(f"servo[{i}].max_rad: expected more than min_rad = {s['min_rad']}")

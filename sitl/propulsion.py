@@ -1,40 +1,64 @@
-"""Propulsion: ESC, motor and battery advanced over one mechanical step (fidelity levels).
+"""Propulsion: ESC, motor and battery advanced over one mechanical step, at four fidelity levels.
 
 The rigid body sees each rotor only through its speed. Over one mechanical step of length dt the
-plant first calls :func:`advance_propulsion`, which integrates the drive chain with its own
-sub-steps and leaves the new rotor speeds in ``drive_state[:, 0]``; it returns the mean rotor
-acceleration over the step, which the rigid-body integrator uses (rotor speed linear in time
-within the step) for the momentum-change torque.
+plant calls :func:`advance_propulsion`, which integrates the drive chain with its own sub-steps and
+leaves the new rotor speeds in ``drive_state[:, 0]``; it returns the mean rotor acceleration over
+the step (the rigid body takes the rotor speed linear in time within the step).
 
-Levels (``LEVELS``):
+Levels (``LEVELS``), all sharing the propeller load and the battery (battery.py):
 - ``mechanical``: ideal rotors, the command *is* the rotor speed (trim, linearisation, tests).
-- ``first_order``: seed 2 eq. 1.17, w = (C_R sigma + w_b) / (T_m s + 1), integrated exactly.
+- ``first_order``: seed 2 eq. 1.17, w = (C_R sigma + w_b) / (T_m s + 1), integrated exactly; the
+  battery supplies P = (M_S w + J w dw/dt) / eta (shaft power plus the power that spins the rotor
+  up, over a constant drive efficiency eta, never negative), solved with eq. 39 for the current.
+  The speed does not depend on the bus voltage: no sag at this level.
+- ``averaged``: the motor as its DC equivalent over a commutation interval. With 120-degree
+  commutation two phases carry the current i in series and their back-EMFs are on the flat tops of
+  eq. 32, so the line sees R, L and 2 k_e w, and d V_dd on average (complementary PWM):
+  L di/dt = d V_dd - 2 k_e w - R i, M_e = 2 k_e i, i_dc = d i. The current is integrated exactly
+  over each sub-step (voltage and speed held) and the bus voltage is solved implicitly with the
+  battery's R_S (the sub-step may be longer than L/R). Commutation transients are neglected.
+- ``switching``: three phase currents, the rotor's electrical angle, the commutation table and
+  the diodes of the open leg resolved (bldc_motor.py, inverter.py, esc.py). Sub-steps end exactly
+  at every commutation and are at most ``electrical_substep_s``; the bus voltage is held over one
+  such interval (the battery's current from the previous one). PWM is averaged over its period.
 
-The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2, with the
-advance ratio and air density frozen over the step.
+The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2, frozen over dt.
 
 Arrays shared with the kernel:
-- drive_state[n_rotors, DRIVE_STATE_SIZE]: column 0 is the rotor speed (rad/s, >= 0).
-- battery_state[BATTERY_STATE_SIZE]
+- drive_state[n_rotors, DRIVE_STATE_SIZE]: column W the rotor speed (rad/s, >= 0), then the phase
+  currents (A; the averaged level keeps its line current in IA), electrical angle, ESC duty, and
+  energy meters (J): copper loss, friction, shaft (aerodynamic) work, energy drawn by the ESC.
+- battery_state[BATTERY_STATE_SIZE]: see battery.py.
 - out[2 n_rotors + 4]: out[:n] mean rotor acceleration (rad/s^2); out[n] battery terminal voltage
   (V); out[n + 1] battery current (A); out[n + 2] SOC; out[n + 3] consumed charge (mAh);
-  out[n + 4 : 2 n + 4] DC current drawn by each ESC (A).
-
-The battery and the electrical levels (averaged, switching) are added by the electrical plant; until
-then the battery outputs are NaN.
+  out[n + 4 : 2 n + 4] mean DC current drawn by each ESC over the step (A).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
+from . import battery
+from .battery import S_CHARGE, S_CURRENT, S_SOC, S_URC, S_VOLTAGE
+from .bldc_motor import (back_emf_shapes, back_emf_shapes_one, exponential_current, mean_current, shaft_speed_step, square_integral,
+                         torque)
+from .esc import duty_to_throttle, ramp, sector, throttle_to_duty
+from .inverter import ALL_KNOWN, NO_PATH, commutation, dc_current, leg_voltages
+
 LEVELS = {"mechanical": 0, "first_order": 1, "averaged": 2, "switching": 3}
-MECHANICAL, FIRST_ORDER = 0, 1
-DRIVE_STATE_SIZE = 1
-BATTERY_STATE_SIZE = 1
-FO_SLOPE, FO_OFFSET, FO_TAU, DRIVE_PARAM_SIZE = 0, 1, 2, 3
+MECHANICAL, FIRST_ORDER, AVERAGED, SWITCHING = 0, 1, 2, 3
+
+# drive_params columns (one row per rotor)
+(FO_SLOPE, FO_OFFSET, FO_TAU, FO_EFF, R_PH, L_PH, KE, POLE_PAIRS, DAMPING, FRICTION, INERTIA, DEAD_BAND,
+ MIN_DUTY, MAX_DUTY, SLEW, ADVANCE, H_SWITCH, H_AVG, DRIVE_PARAM_SIZE) = range(19)
+# drive_state columns
+W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, DRIVE_STATE_SIZE = range(11)
+BATTERY_STATE_SIZE = battery.STATE_SIZE
+# switching: the bus voltage is held over intervals of at most this (s)
+BUS_INTERVAL_S = 2.5e-4
 
 
 @dataclass(frozen=True)
@@ -46,63 +70,524 @@ class PropulsionModel:
     battery_params: np.ndarray
     table: np.ndarray
     n_rotors: int
+    initial_soc: float
+    fidelity: str
+
+
+def _need(airframe, name: str, section: str, keys: tuple[str, ...] = ()) -> dict:
+    sec = airframe.sections.get(section)
+    if sec is None:
+        raise ValueError(f"{airframe.path}: fidelity {name!r} needs a [{section}] section")
+    missing = [k for k in keys if sec.get(k) is None]
+    if missing:
+        raise ValueError(f"{airframe.path}: fidelity {name!r} needs {', '.join(section + '.' + k for k in missing)}")
+    return sec
 
 
 def build_propulsion(airframe, fidelity: str | None = None) -> PropulsionModel:
-    """Pack the airframe's propulsion data for a level (the airframe's own when fidelity is None)."""
+    """Pack the airframe's propulsion data for a level (the airframe's own when fidelity is None).
+
+    Raises ValueError naming what is missing when the airframe lacks the data of that level.
+    """
     name = fidelity or airframe.fidelity
     if name not in LEVELS:
         raise ValueError(f"unknown fidelity {name!r}; expected one of {sorted(LEVELS)}")
-    pro = airframe.section("propulsion")
+    level = LEVELS[name]
     n = len(airframe.rotors)
-    params = np.zeros((n, DRIVE_PARAM_SIZE))
-    if name == "first_order":
-        missing = [k for k in ("throttle_to_speed_slope_rad_s", "throttle_to_speed_offset_rad_s", "time_constant_s")
-                   if pro.get(k) is None]
-        if missing:
-            raise ValueError(f"{airframe.path}: fidelity 'first_order' needs propulsion.{', propulsion.'.join(missing)}")
-        params[:, FO_SLOPE] = pro["throttle_to_speed_slope_rad_s"]
-        params[:, FO_OFFSET] = pro["throttle_to_speed_offset_rad_s"]
-        params[:, FO_TAU] = pro["time_constant_s"]
-    return PropulsionModel(LEVELS[name], params, np.zeros(1), np.zeros((1, 1)), n)
+    p = np.zeros((n, DRIVE_PARAM_SIZE))
+    pro = airframe.section("propulsion")
+    p[:, INERTIA] = airframe.propeller["rotor_inertia_kg_m2"]
+    if level == FIRST_ORDER:
+        _need(airframe, name, "propulsion", ("throttle_to_speed_slope_rad_s", "throttle_to_speed_offset_rad_s",
+                                             "time_constant_s"))
+        p[:, FO_SLOPE] = pro["throttle_to_speed_slope_rad_s"]
+        p[:, FO_OFFSET] = pro["throttle_to_speed_offset_rad_s"]
+        p[:, FO_TAU] = pro["time_constant_s"]
+        p[:, FO_EFF] = pro["drive_efficiency"]
+    if level in (AVERAGED, SWITCHING):
+        mot = _need(airframe, name, "motor")
+        esc = airframe.sections.get("esc") or {}
+        p[:, R_PH] = 0.5 * mot["phase_to_phase_resistance_ohm"]
+        p[:, L_PH] = 0.5 * mot["phase_to_phase_inductance_h"]
+        p[:, KE] = mot["back_emf_constant_v_s_rad"]
+        p[:, POLE_PAIRS] = mot["pole_count"] // 2
+        p[:, DAMPING] = mot["viscous_damping_n_m_s_rad"]
+        p[:, FRICTION] = mot["friction_torque_n_m"]
+        p[:, DEAD_BAND] = esc.get("throttle_dead_band", 0.0)
+        p[:, MIN_DUTY] = esc.get("min_duty", 0.0)
+        p[:, MAX_DUTY] = esc.get("max_duty", 1.0)
+        p[:, SLEW] = esc.get("duty_slew_per_s", 0.0)
+        p[:, ADVANCE] = math.radians(esc.get("timing_advance_deg", 0.0))
+        p[:, H_SWITCH] = pro["electrical_substep_s"]
+        p[:, H_AVG] = pro["averaged_substep_s"]
+    bat = airframe.sections.get("battery")
+    if bat is not None:
+        bp, table, soc0 = battery.build_battery(bat)
+    elif level == MECHANICAL:
+        # ideal rotors need no battery; its outputs are then not defined
+        bp, table, soc0 = np.zeros(battery.B_SIZE), np.full((2, 2), np.nan), math.nan
+        bp[battery.B_CAPACITY_AS] = 1.0
+    else:
+        _need(airframe, name, "battery")
+    return PropulsionModel(level, p, bp, table, n, soc0, name)
+
+
+def with_supply(model: PropulsionModel, voltage_v: float) -> PropulsionModel:
+    """The same drive chain fed by an ideal supply of voltage_v instead of the battery (thrust stand)."""
+    bp, table, soc0 = battery.ideal_source(voltage_v)
+    return PropulsionModel(model.level, model.drive_params, bp, table, model.n_rotors, soc0, model.fidelity)
 
 
 def initial_drive_state(model: PropulsionModel) -> np.ndarray:
+    """Rotors at rest, no current, ESC duty 0, meters at zero."""
     return np.zeros((model.n_rotors, DRIVE_STATE_SIZE))
 
 
 def initial_battery_state(model: PropulsionModel) -> np.ndarray:
-    return np.zeros(BATTERY_STATE_SIZE)
+    """Battery at its initial SOC (battery.initial_soc, full charge by default), relaxed (U_RC = 0)."""
+    return battery.initial_state(model.initial_soc)
 
 
 def battery_readout(model: PropulsionModel, battery_state: np.ndarray) -> np.ndarray:
-    """(terminal voltage V, current A, SOC, consumed mAh) at rest, before the first step."""
-    return np.array([np.nan, 0.0, np.nan, 0.0])
+    """(terminal voltage V, current A, SOC, consumed mAh) of a battery state."""
+    return np.array([battery.terminal_voltage(battery_state, battery_state[S_CURRENT], model.battery_params,
+                                              model.table),
+                     battery_state[S_CURRENT], battery_state[S_SOC], battery_state[S_CHARGE] / 3.6])
 
 
 def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_torque_nm) -> np.ndarray:
-    """Throttle that holds each rotor at the given speed in steady state (inverse of eq. 1.17)."""
+    """Throttle that holds each rotor at that speed under that shaft load, in steady state at the
+    initial battery state (for mechanical: the speeds themselves).
+
+    averaged/switching: the DC-equivalent motor (see the module docstring) in steady state,
+    2 k_e i = M_S + B w + M_f, d V = 2 k_e w + R i, with the bus voltage V from eq. 39 under the
+    total current of all rotors: V^2 - E V + R_S P = 0, P the electrical power of all motors.
+    """
     w = np.asarray(rotor_speed_rad_s, float)
+    m_s = np.asarray(shaft_torque_nm, float)
+    p = model.drive_params
     if model.level == MECHANICAL:
         return w.copy()
-    return (w - model.drive_params[:, FO_OFFSET]) / model.drive_params[:, FO_SLOPE]
+    if model.level == FIRST_ORDER:
+        return (w - p[:, FO_OFFSET]) / p[:, FO_SLOPE]
+    k_line = 2.0 * p[:, KE]
+    r_line = 2.0 * p[:, R_PH]
+    i = (m_s + p[:, DAMPING] * w + p[:, FRICTION]) / k_line
+    power = float(np.sum((k_line * w + r_line * i) * i))
+    state = initial_battery_state(model)
+    e = battery.open_circuit_voltage(state[S_SOC], model.battery_params, model.table)
+    rs = model.battery_params[battery.B_RS]
+    disc = e * e - 4.0 * rs * power
+    if disc < 0.0:
+        raise ValueError(f"the battery cannot deliver {power:.0f} W (E = {e:.2f} V, R_S = {rs:.4f} ohm)")
+    v = 0.5 * (e + math.sqrt(disc))
+    duty = (k_line * w + r_line * i) / v
+    return duty_to_throttle(duty, p[:, DEAD_BAND], p[:, MIN_DUTY], p[:, MAX_DUTY])
+
+
+@njit(cache=True)
+def _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out):
+    n = drive_state.shape[0]
+    for r in range(n):
+        out[r] = (drive_state[r, W] - w_start[r]) / dt
+        out[n + 4 + r] = esc_charge[r] / dt
+    out[n] = battery.terminal_voltage(battery_state, battery_state[S_CURRENT], battery_params, table)
+    out[n + 1] = battery_state[S_CURRENT]
+    out[n + 2] = battery_state[S_SOC]
+    out[n + 3] = battery_state[S_CHARGE] / 3.6
+
+
+@njit(cache=True)
+def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
+    """Seed 2 eq. 1.17 per rotor, the battery current from the shaft power (module docstring)."""
+    n = drive_state.shape[0]
+    power = np.empty(n)
+    total = 0.0
+    for r in range(n):
+        w0 = drive_state[r, W]
+        # the steady speed cannot be negative (w_b < 0 at low throttle)
+        target = max(p[r, FO_SLOPE] * command[r] + p[r, FO_OFFSET], 0.0)
+        w1 = target + (w0 - target) * math.exp(-dt / p[r, FO_TAU])
+        w_mid = 0.5 * (w0 + w1)
+        shaft = load_coef[r] * w_mid * w_mid * w_mid
+        spin_up = p[r, INERTIA] * w_mid * (w1 - w0) / dt
+        power[r] = max(shaft + spin_up, 0.0) / p[r, FO_EFF]
+        total += power[r]
+        drive_state[r, W] = w1
+        drive_state[r, E_SHAFT] += shaft * dt
+    current = battery.current_for_power(total, battery_state, battery_params, table)
+    v = battery.terminal_voltage(battery_state, current, battery_params, table)
+    for r in range(n):
+        share = power[r] / v if v > 0.0 else 0.0
+        esc_charge[r] = share * dt
+        drive_state[r, E_DC] += power[r] * dt
+    battery.step(battery_state, current, v, dt, battery_params)
+
+
+@njit(cache=True)
+def _ramp_response(y0, a0, a1, r, tau, t, ex):
+    """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
+
+    ex = exp(-t / tau), computed once by the caller for the phases that share t.
+    """
+    q = a1 / r
+    p0 = (a0 - a1 * tau) / r
+    c = y0 - p0
+    y = p0 + q * t + c * ex
+    integral = p0 * t + 0.5 * q * t * t + c * tau * (1.0 - ex)
+    t_integral = 0.5 * p0 * t * t + q * t ** 3 / 3.0 + c * tau * (tau - (t + tau) * ex)
+    return y, integral, t_integral
+
+
+@njit(cache=True)
+def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
+    """One commutation from current i0 (see sector_average).
+
+    Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t, common
+    C + beta t (A = rate_out, C = rate_common, beta = 2 E / T_s the slope of the outgoing phase's
+    back-EMF ramp). Returns (duration t_c, common current after it, integral of the torque current
+    common - (t / T_s) outgoing, integral of sum i^2).
+    """
+    tau = l_ph / r_ph
+    a0 = -rate_out / 3.0
+    a1 = 2.0 * beta / 3.0
+    # duration: the outgoing current reaches zero (Newton from the linear estimate)
+    t_c = min(3.0 * l_ph * i0 / rate_out, t_s)
+    for _ in range(2):
+        ex = math.exp(-t_c / tau)
+        y = _ramp_response(i0, a0, a1, r_ph, tau, t_c, ex)[0]
+        dy = (a0 + a1 * t_c - r_ph * y) / l_ph
+        if dy >= 0.0:
+            t_c = t_s
+            break
+        t_c = min(max(t_c - y / dy, 0.0), t_s)
+    ex = math.exp(-t_c / tau)
+    t_out = _ramp_response(i0, a0, a1, r_ph, tau, t_c, ex)[2]
+    i1, common, _t = _ramp_response(i0, rate_common / 3.0, beta / 3.0, r_ph, tau, t_c, ex)
+    i1 = max(i1, 0.0)
+    torque_int = common - t_out / t_s
+    # outgoing i0 -> 0, common i0 -> i1, incoming 0 -> i1, taken linear for the copper loss
+    square_int = t_c * (i0 * i0 + (i0 * i0 + i0 * i1 + i1 * i1) + i1 * i1) / 3.0
+    return t_c, i1, torque_int, square_int
+
+
+@njit(cache=True)
+def _recovery(i1, u, r_line, tau, t_r):
+    """Line current after t_r from i1 under u, its integral and the integral of its square."""
+    if t_r <= 0.0:
+        return i1, 0.0, 0.0
+    a = math.exp(-t_r / tau)
+    return (exponential_current(i1, u, r_line, a), mean_current(i1, u, r_line, a, tau, t_r) * t_r,
+            square_integral(i1, u, r_line, a, tau, t_r))
+
+
+@njit(cache=True)
+def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
+    """Periodic steady state of the 120-degree drive over two sectors (averaged level).
+
+    e = k_e w the back-EMF plateau, t_s = pi / (3 w_e) the sector period. Each sector begins with
+    a commutation: the outgoing phase's current decays through a diode while the incoming one
+    builds up (solved per phase with R, _commutation);
+    Kirchhoff on the star gives (derivation in docs/electrical.md), per unit 1 / (3 L_ph), at the
+    start of the commutation (the outgoing back-EMF then leaves its plateau, slope 2 E / T_s):
+      high-side commutation: outgoing decays at d V + 2 E, common phase changes at d V - 4 E;
+      low-side commutation:  outgoing decays at (2 - d) V + 2 E, common changes at (2d - 1) V - 4 E.
+    The rest of the sector is the DC-equivalent line, 2 L_ph di/dt = d V - 2 E - 2 R_ph i.
+    The periodic state (the current before the high-side commutation) is found by fixed-point
+    iteration of the two-sector map from i_start (<= 0: from the DC equivalent), at most max_iter
+    times. Returns (mean torque current i_T, M_e = 2 k_e i_T; mean of sum i_x^2, the copper loss
+    over R_ph; the periodic state). Only for motoring (d V > 2 E); the caller handles the rest.
+    """
+    tau = l_ph / r_ph
+    u = duty * v_dd - 2.0 * e
+    r_line = 2.0 * r_ph
+    beta = 2.0 * e / t_s
+    i0 = i_start if i_start > 0.0 else u / r_line
+    torque_int = 0.0
+    square_int = 0.0
+    for _ in range(max_iter):
+        torque_int = 0.0
+        square_int = 0.0
+        start = i0
+        for kind in range(2):
+            if kind == 0:
+                t_c, i1, qt, q2 = _commutation(i0, duty * v_dd + 2.0 * e, duty * v_dd - 4.0 * e, beta, r_ph, l_ph,
+                                               t_s)
+            else:
+                t_c, i1, qt, q2 = _commutation(i0, (2.0 - duty) * v_dd + 2.0 * e,
+                                               (2.0 * duty - 1.0) * v_dd - 4.0 * e, beta, r_ph, l_ph, t_s)
+            torque_int += qt
+            square_int += q2
+            i0, q, q_sq = _recovery(i1, u, r_line, tau, t_s - t_c)
+            torque_int += q
+            square_int += 2.0 * q_sq
+        if abs(i0 - start) <= 1e-7 * (abs(start) + 1e-9):
+            break
+    return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
+
+
+@njit(cache=True)
+def _averaged_drive(on, duty, v_dd, w, p, i_start):
+    """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor."""
+    r_ph = p[R_PH]
+    e = p[KE] * w
+    if on:
+        u = duty * v_dd - 2.0 * e
+    elif 2.0 * e > v_dd:
+        u = v_dd - 2.0 * e   # all switches open: the diodes rectify the back-EMF into the bus
+    else:
+        return 0.0, 0.0, 0.0, 0.0
+    peak = 0.0
+    if on and u > 0.0 and w > 0.0:
+        # warm-started: one map iteration per sub-step tracks the periodic state
+        i_t, sq, peak = sector_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w),
+                                       i_start, 1 if i_start > 0.0 else 4)
+    else:
+        # regeneration, rectification or stall: the plain DC equivalent (no commutation)
+        i_t = u / (2.0 * r_ph)
+        sq = 2.0 * i_t * i_t
+    copper = r_ph * sq
+    # the DC current from the power balance over a sector (the winding energy is periodic)
+    i_dc = (copper + 2.0 * e * i_t) / v_dd if v_dd > 0.0 else 0.0
+    return i_t, i_dc, copper, peak
+
+
+@njit(cache=True)
+def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
+    """Sector-averaged motors (sector_average) over sub-steps of at most averaged_substep_s.
+
+    The windings' L / R (0.1-1 ms) is taken as settled within a sub-step: the currents are the
+    periodic steady state of the sector at the present speed, duty and bus voltage (warm-started
+    from the previous sub-step, kept in column IC). The bus voltage solves eq. 39 linearly
+    implicitly: the total current is linearised about the last sub-step with the DC-equivalent
+    conductance sum d^2 / R (an upper bound of the true one, so the coupling stays damped).
+    """
+    n = drive_state.shape[0]
+    n_sub = max(1, int(math.ceil(dt / p[0, H_AVG] - 1e-9)))
+    h = dt / n_sub
+    rs = battery_params[battery.B_RS]
+    on = np.zeros(n, dtype=np.bool_)
+    for _ in range(n_sub):
+        e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
+        v_last = battery_state[S_VOLTAGE] if battery_state[S_VOLTAGE] > 0.0 else e_oc
+        slope = 0.0
+        for r in range(n):
+            target, on[r] = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, MIN_DUTY], p[r, MAX_DUTY])
+            d = ramp(drive_state[r, DUTY], target, p[r, SLEW], h) if on[r] else 0.0
+            drive_state[r, DUTY] = d
+            slope += d * d / (2.0 * p[r, R_PH])
+        v = max((e_oc - rs * (battery_state[S_CURRENT] - slope * v_last)) / (1.0 + rs * slope), 0.0)
+        total = 0.0
+        for r in range(n):
+            w = drive_state[r, W]
+            i_t, i_dc, copper, peak = _averaged_drive(on[r], drive_state[r, DUTY], v, w, p[r], drive_state[r, IC])
+            total += i_dc
+            esc_charge[r] += i_dc * h
+            w1, m_fric, m_aero = shaft_speed_step(w, 2.0 * p[r, KE] * i_t, load_coef[r], p[r, DAMPING],
+                                                  p[r, FRICTION], p[r, INERTIA], h)
+            w_mid = 0.5 * (w + w1)
+            drive_state[r, IA] = i_t
+            drive_state[r, IB] = -i_t
+            drive_state[r, IC] = peak
+            drive_state[r, W] = w1
+            drive_state[r, E_COPPER] += copper * h
+            drive_state[r, E_FRICTION] += m_fric * w_mid * h
+            drive_state[r, E_SHAFT] += m_aero * w_mid * h
+            drive_state[r, E_DC] += v * i_dc * h
+        battery.step(battery_state, total, v, h, battery_params)
+
+
+@njit(cache=True)
+def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
+    """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
+
+    Sub-steps end at every commutation and at every diode turn-off (located exactly). While a
+    diode carries an outgoing current (the commutation), they are at most electrical_substep_s,
+    the outgoing back-EMF being on its ramp. Between commutations two phases conduct on the
+    flat tops of their back-EMFs, so the exponential line solution is exact up to the next event
+    (with timing advance the tops are not aligned with the sectors: electrical_substep_s again);
+    the open leg's terminal is checked against the rails at both ends of the step.
+    """
+    r_ph = p[R_PH]
+    tau = p[L_PH] / r_ph
+    pp = p[POLE_PAIRS]
+    h_fine = p[H_SWITCH]
+    t = 0.0
+    charge = 0.0
+    half = 0.5 * v_dd
+    while span - t > 1e-12:
+        h = span - t
+        w = ds[W]
+        target, on = throttle_to_duty(throttle, p[DEAD_BAND], p[MIN_DUTY], p[MAX_DUTY])
+        k, rest = sector(ds[THETA], p[ADVANCE])
+        high, low = commutation(k)
+        w_e = pp * w
+        at_commutation = w_e * h >= rest
+        if at_commutation:
+            h = rest / w_e
+        commutating = False
+        for j in range(3):
+            i[j] = ds[IA + j]
+            if i[j] != 0.0 and not (on and (j == high or j == low)):
+                commutating = True
+        if (commutating or p[ADVANCE] != 0.0) and h > h_fine:
+            h = h_fine
+            at_commutation = False
+        duty = ramp(ds[DUTY], target, p[SLEW], h) if on else 0.0
+        ds[DUTY] = duty
+        back_emf_shapes(ds[THETA] + 0.5 * w_e * h, f)
+        for j in range(3):
+            e[j] = p[KE] * w * f[j]
+        mode = leg_voltages(on, high, low, duty, v_dd, i, e, v, up)
+        # driving voltage of each phase (ALL_KNOWN) or of the line x-y (one leg open), held over h
+        r_eff = r_ph
+        x, y, o = 0, 1, 2
+        if mode == ALL_KNOWN:
+            v_n = (v[0] + v[1] + v[2] - e[0] - e[1] - e[2]) / 3.0
+            for j in range(3):
+                u_x[j] = v[j] - v_n - e[j]
+        elif mode != NO_PATH:
+            o = mode
+            x = (o + 1) % 3
+            y = (o + 2) % 3
+            r_eff = 2.0 * r_ph
+            u_x[x] = v[x] - v[y] - e[x] + e[y]
+            u_x[y] = -u_x[x]
+            u_x[o] = 0.0
+            # the open terminal v_n + e_o moves with e_o (linear in the angle within the step):
+            # stop where it would reach a rail, its diode then conducts
+            v_mid = 0.5 * (v[x] + v[y] - e[x] - e[y])
+            f0 = back_emf_shapes_one(ds[THETA], o)
+            f1 = back_emf_shapes_one(ds[THETA] + w_e * h, o)
+            v_end = v_mid + p[KE] * w * f1
+            if abs(v_end) > half and f1 != f0:
+                v_start = v_mid + p[KE] * w * f0
+                rail = half if v_end > half else -half
+                frac = (rail - v_start) / (v_end - v_start)
+                if 0.0 < frac < 1.0:
+                    h = max(frac * h, 1e-9)
+                    at_commutation = False
+        # a diode stops conducting when its current reaches zero: end the sub-step there (exact
+        # for the exponential solution), so that its turn-off does not leak into the other phases
+        ends = -1
+        if mode != NO_PATH:
+            for j in range(3):
+                driven = on and (j == high or j == low)
+                i_inf = u_x[j] / r_eff
+                if not driven and i[j] != 0.0 and i_inf * i[j] < 0.0:
+                    t_zero = tau * math.log((i[j] - i_inf) / (-i_inf))
+                    if t_zero < h:
+                        h = t_zero
+                        ends = j
+                        at_commutation = False
+        a = math.exp(-h / tau)
+        sq = 0.0
+        if mode == NO_PATH:
+            for j in range(3):
+                i1[j] = 0.0
+                i_avg[j] = 0.0
+        elif mode == ALL_KNOWN:
+            for j in range(3):
+                i1[j] = exponential_current(i[j], u_x[j], r_ph, a)
+                i_avg[j] = mean_current(i[j], u_x[j], r_ph, a, tau, h)
+                sq += square_integral(i[j], u_x[j], r_ph, a, tau, h)
+        else:
+            i1[x] = exponential_current(i[x], u_x[x], r_eff, a)
+            i1[y] = -i1[x]
+            i1[o] = 0.0
+            i_avg[x] = mean_current(i[x], u_x[x], r_eff, a, tau, h)
+            i_avg[y] = -i_avg[x]
+            i_avg[o] = 0.0
+            sq = 2.0 * square_integral(i[x], u_x[x], r_eff, a, tau, h)
+        if ends >= 0:
+            # the phases share the residual of rounding so that the currents still sum to zero
+            s = i1[0] + i1[1] + i1[2] - i1[ends]
+            i1[ends] = 0.0
+            for j in range(3):
+                if j != ends:
+                    i1[j] -= 0.5 * s
+        i_dc = dc_current(up, i_avg)
+        charge += i_dc * h
+        w1, m_fric, m_aero = shaft_speed_step(w, torque(p[KE], f, i_avg), load_coef, p[DAMPING], p[FRICTION],
+                                              p[INERTIA], h)
+        w_mid = 0.5 * (w + w1)
+        for j in range(3):
+            ds[IA + j] = i1[j]
+        ds[W] = w1
+        # the angle advances with the speed used to place the commutation (lands on it exactly)
+        ds[THETA] = (ds[THETA] + (rest if at_commutation else w_e * h)) % (2.0 * math.pi)
+        ds[E_COPPER] += r_ph * sq
+        ds[E_FRICTION] += m_fric * w_mid * h
+        ds[E_SHAFT] += m_aero * w_mid * h
+        ds[E_DC] += v_dd * i_dc * h
+        t += h
+    return charge
+
+
+@njit(cache=True)
+def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
+    """Three-phase motors; the bus voltage is held over intervals of at most BUS_INTERVAL_S.
+
+    It is set linearly implicitly from eq. 39: the total current is linearised about the last
+    interval with the DC conductance sum d^2 / R (an upper bound), so the coupling stays damped
+    even when the interval is longer than L / R.
+    """
+    n = drive_state.shape[0]
+    n_int = max(1, int(math.ceil(dt / BUS_INTERVAL_S - 1e-9)))
+    span = dt / n_int
+    f, e, i, i1, i_avg, u_x, v, up = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
+                                      np.empty(3), np.empty(3))
+    rs = battery_params[battery.B_RS]
+    for _ in range(n_int):
+        e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
+        v_last = battery_state[S_VOLTAGE] if battery_state[S_VOLTAGE] > 0.0 else e_oc
+        slope = 0.0
+        for r in range(n):
+            d = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, MIN_DUTY], p[r, MAX_DUTY])[0]
+            slope += d * d / (2.0 * p[r, R_PH])
+        v_dd = max((e_oc - rs * (battery_state[S_CURRENT] - slope * v_last)) / (1.0 + rs * slope), 0.0)
+        total = 0.0
+        for r in range(n):
+            q = _switching_interval(drive_state[r], command[r], load_coef[r], span, v_dd, p[r], f, e, i, i1,
+                                    i_avg, u_x, v, up)
+            esc_charge[r] += q
+            total += q / span
+        battery.step(battery_state, total, v_dd, span, battery_params)
 
 
 @njit(cache=True)
 def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
                        table, out):
-    """Advance the drive chain by dt; see the module docstring for the array layout."""
+    """Advance the drive chain by dt (s); see the module docstring for the array layout.
+
+    command: throttle 0..1 per rotor (mechanical: rotor speed, rad/s). Raises ValueError on a
+    non-finite command or load, or a non-positive dt, before touching the state.
+    """
     n = drive_state.shape[0]
-    for i in range(n):
-        w0 = drive_state[i, 0]
-        if level == MECHANICAL:
-            w1 = command[i]
-            out[i] = 0.0
-        else:
-            # seed 2 eq. 1.17; the steady speed cannot be negative (w_b < 0 at low throttle)
-            target = drive_params[i, FO_SLOPE] * command[i] + drive_params[i, FO_OFFSET]
-            if target < 0.0:
-                target = 0.0
-            w1 = target + (w0 - target) * np.exp(-dt / drive_params[i, FO_TAU])
-            out[i] = (w1 - w0) / dt
-        drive_state[i, 0] = w1
+    if not dt > 0.0:
+        raise ValueError("advance_propulsion: dt must be positive")
+    for r in range(n):
+        if not (np.isfinite(command[r]) and np.isfinite(load_coef[r])):
+            raise ValueError("advance_propulsion: non-finite command or load coefficient")
+    w_start = np.empty(n)
+    esc_charge = np.zeros(n)
+    for r in range(n):
+        w_start[r] = drive_state[r, W]
+    if level == MECHANICAL:
+        for r in range(n):
+            drive_state[r, W] = max(command[r], 0.0)
+        battery.step(battery_state, 0.0, battery.terminal_voltage(battery_state, 0.0, battery_params, table), dt,
+                     battery_params)
+    elif level == FIRST_ORDER:
+        _first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                     esc_charge)
+    elif level == AVERAGED:
+        _averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                  esc_charge)
+    else:
+        _switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                   esc_charge)
+    _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out)
+    if level == MECHANICAL:
+        for r in range(n):
+            out[r] = 0.0
