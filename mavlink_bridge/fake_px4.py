@@ -184,6 +184,8 @@ class FakePx4:
                     raise TimeoutError(f"fake PX4: mission not finished in {timeout_s} s (phase {self._phase})")
                 r, _, _ = select.select([self.sock], [], [], 0.5)
                 if not r:
+                    if self._done_at_s is not None:
+                        break              # landed and the simulator went quiet
                     continue
                 if self.udp:
                     data, self._peer = self.sock.recvfrom(65536)

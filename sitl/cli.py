@@ -166,12 +166,67 @@ def add_ardupilot_params(sub) -> None:
     p.set_defaults(func=cmd_ardupilot_params)
 
 
+# --- sitl run / demo / px4-airframe (PX4 link, sitl/daemon.py) ---------------------------------
+def add_run(sub) -> None:
+    from .daemon import add_run_arguments, run_command
+    p = sub.add_parser("run", help="the simulator daemon: serve PX4 (TCP 4560+N) or ArduPilot (JSON)")
+    add_run_arguments(p)
+    p.set_defaults(func=run_command)
+
+
+def cmd_demo(args) -> int:
+    from .daemon import run_demo
+    summary = run_demo(args.airframe, speed=None if args.fast else args.speed)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"demo {summary['airframe']}: {'completed' if summary['completed'] else 'NOT completed'}, "
+              f"{summary['waypoints_reached']}/{summary['waypoints']} waypoints, max altitude "
+              f"{summary['max_altitude_m']:.2f} m, largest error while holding {summary['max_hold_error_m']:.2f} m, "
+              f"landed {summary['final_offset_m']:.2f} m from take-off, flight {summary['flight_time_s']:.1f} s, "
+              f"battery {summary['battery_voltage_v']:.2f} V after {summary['battery_consumed_mah']:.0f} mAh, "
+              f"{summary['steps']} steps in {summary['wall_s']:.1f} s wall")
+    return 0 if summary["completed"] else 1
+
+
+def add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="fly take-off, hover, yaw, square, land against a built-in PX4 stand-in")
+    _airframe_arg(p)
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="speed factor against the wall clock (default 1)")
+    pace.add_argument("--fast", action="store_true", help="as fast as the controller answers")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+
+def cmd_px4_airframe(args) -> int:
+    from .px4_airframe import REPO_DIR, file_name, generate
+    a = load_airframe(resolve_airframe_path(args.file))
+    text = generate(a)
+    if args.write:
+        REPO_DIR.mkdir(parents=True, exist_ok=True)
+        (REPO_DIR / file_name(a)).write_text(text)
+        print(REPO_DIR / file_name(a))
+    else:
+        print(text, end="")
+    return 0
+
+
+def add_px4_airframe(sub) -> None:
+    p = sub.add_parser("px4-airframe", help="the PX4 posix airframe file (control allocation) of an airframe")
+    _airframe_arg(p, flag=False)
+    p.add_argument("--write", action="store_true", help="write it to px4/airframes/ instead of printing it")
+    p.set_defaults(func=cmd_px4_airframe)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (add_airframe, add_trim, add_bench):
         add(sub)
     add_ardupilot_params(sub)
+    for add in (add_run, add_demo, add_px4_airframe):
+        add(sub)
     return parser
 
 
