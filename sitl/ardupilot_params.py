@@ -145,7 +145,8 @@ def ardupilot_outputs(airframe: Airframe) -> ArduPilotOutputs:
                             f"(AP_MotorsTri), expected [{TRI_YAW_CHANNEL}], got {list(servos)}")
         if yaw_angle is None:
             problems.append("ardupilot.yaw_servo_angle_deg: missing, expected MOT_YAW_SV_ANGLE in [5, 80] deg")
-        lists_ok = all(len(v) == n_servo for v in servo_lists.values())
+        lists_ok = all(len(servo_lists[k]) == n_servo
+                       for k in ("servo_pwm_min_us", "servo_pwm_trim_us", "servo_pwm_max_us"))
         for j, s in enumerate(airframe.servos):
             if lists_ok:
                 lo, tr, hi = (servo_lists[k][j] for k in ("servo_pwm_min_us", "servo_pwm_trim_us", "servo_pwm_max_us"))
