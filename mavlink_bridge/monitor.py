@@ -1,0 +1,446 @@
+"""The daemon's own MAVLink system: the plant's truth for ground stations, and the sim parameters.
+
+Endpoint: a UDP socket bound to 127.0.0.1:(15600 + instance) by default. A ground station or script
+connects to it (QGroundControl: a UDP link with server 127.0.0.1:15600; MAVProxy:
+``--master udpout:127.0.0.1:15600``; pymavlink: ``mavutil.mavlink_connection("udpout:127.0.0.1:15600")``
+and send any message first, e.g. a HEARTBEAT). Every address that sends us a datagram receives the
+stream from then on (up to MAX_PEERS, newest kept); ``targets`` adds fixed destinations, e.g.
+127.0.0.1:14550 where QGroundControl listens by default.
+Port choice: 15600 + N, N = 0..255, clashes with none of PX4's ports (TCP 4560+N, UDP 14540-14549,
+14550, 14560+N, 14580+N, 18570+N) nor ArduPilot's (TCP 5760/5762/5763 + 10N, UDP 5501 + 10N,
+9002/9003/9005 + 10N) nor MAVProxy's 14550/14551.
+
+Identity: sysid 200 + N by default (PX4 instances are 1 + N, ArduPilot 1 or 1 + N with
+--auto-sysid, ground stations 255 and MAVProxy/companions 254 down to 240), component 1
+(MAV_COMP_ID_AUTOPILOT1), HEARTBEAT type from the rotor count (tricopter, quadrotor, hexarotor,
+octorotor) with autopilot MAV_AUTOPILOT_GENERIC: QGroundControl ignores MAV_AUTOPILOT_INVALID
+heartbeats when it creates vehicles, so it shows the plant as a second vehicle beside the
+autopilot. MAVLink 2, common dialect (plus ESC_INFO/ESC_STATUS, esc_messages.py).
+
+Stream (rates in Hz of *sim* time, configurable, changed live by MAV_CMD_SET_MESSAGE_INTERVAL):
+HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION (body->NED, w x y z), LOCAL_POSITION_NED,
+GLOBAL_POSITION_INT (lat/lon by PX4's MapProjection of sitl/sensors.py, the one PX4 uses for its
+ground truth), BATTERY_STATUS (pack voltage in cell 0 with the others UINT16_MAX, as common.xml asks
+when cell voltages are not measured; current, consumed mAh and energy, remaining %), ESC_STATUS
+(rpm, bus voltage, DC current per motor, four per message) and ESC_INFO (online/failed), the servo
+angles (tail tilt) as NAMED_VALUE_FLOAT "SRV<n>_DEG" in degrees, and WIND_COV (truth wind, NED).
+Servo angles are sent as NAMED_VALUE_FLOAT because the standard servo messages (SERVO_OUTPUT_RAW,
+ACTUATOR_OUTPUT_STATUS) carry what an autopilot *commands*, not the angle the servo reached;
+QGroundControl's MAVLink Inspector and MAVProxy's ``graph NAMED_VALUE_FLOAT[SRV1_DEG].value``
+plot it.
+
+Commands (COMMAND_LONG or COMMAND_INT, each answered with COMMAND_ACK): SET_MESSAGE_INTERVAL
+(param2 -1 stops, 0 restores the default, > 0 the interval in us), GET_MESSAGE_INTERVAL (answered
+with MESSAGE_INTERVAL), REQUEST_MESSAGE (sent at the next step); anything else UNSUPPORTED.
+Parameters (sitl/sim_params.py): PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by index or name) and
+PARAM_SET, each answered with PARAM_VALUE (type REAL32 for every parameter). A PARAM_SET that is
+out of range or not a whole number where one is needed is refused: the PARAM_VALUE carries the old
+value, and a STATUSTEXT says why. MISSION_REQUEST_LIST is answered with MISSION_COUNT 0 so that
+ground stations stop asking.
+Messages addressed to another system are ignored; datagrams that do not parse as MAVLink are
+counted (``stats.malformed``) and dropped.
+
+Threads: ``publish`` runs on the daemon thread; a receiver thread answers requests at once (so
+parameters can be read and set while the autopilot is not stepping) and sends a HEARTBEAT every
+wall-clock second while sim time stands still.
+"""
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from mavlink_bridge.esc_messages import (ESC_CONNECTION_TYPE_PPM, ESC_FAILURE_GENERIC, ESC_INFO,  # noqa: E402
+                                         ESC_INFO_ID, ESC_STATUS, ESC_STATUS_ID, INT16_MAX)
+from sitl.rotations import euler_from_quaternion  # noqa: E402
+from sitl.sensors import Home, MapProjection  # noqa: E402
+from sitl.sim_params import ParamError, ParamTable  # noqa: E402
+from sitl.types import Truth  # noqa: E402
+
+MONITOR_BASE_PORT = 15600
+SYSID_BASE = 200
+COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+MAX_PEERS = 8
+UINT16_MAX = 65535
+MAV_TYPES = {3: mavlink.MAV_TYPE_TRICOPTER, 4: mavlink.MAV_TYPE_QUADROTOR, 6: mavlink.MAV_TYPE_HEXAROTOR,
+             8: mavlink.MAV_TYPE_OCTOROTOR}
+
+DEFAULT_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 2.0, "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 50.0,
+    "LOCAL_POSITION_NED": 25.0, "GLOBAL_POSITION_INT": 10.0, "BATTERY_STATUS": 5.0, "ESC_STATUS": 10.0,
+    "ESC_INFO": 1.0, "NAMED_VALUE_FLOAT": 10.0, "WIND_COV": 5.0,
+}
+MESSAGE_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
+               "GLOBAL_POSITION_INT": 33, "BATTERY_STATUS": 147, "ESC_STATUS": ESC_STATUS_ID,
+               "ESC_INFO": ESC_INFO_ID, "NAMED_VALUE_FLOAT": 251, "WIND_COV": 231}
+NAMES_BY_ID = {v: k for k, v in MESSAGE_IDS.items()}
+
+
+def default_port(instance: int) -> int:
+    return MONITOR_BASE_PORT + instance
+
+
+def default_sysid(instance: int) -> int:
+    return SYSID_BASE + instance
+
+
+def check_identity(sysid: int, port: int) -> None:
+    if not (1 <= sysid <= 254):
+        raise ValueError(f"monitor sysid {sysid}: expected 1..254 (255 is the ground stations')")
+    if not (0 <= port <= 65535):
+        raise ValueError(f"monitor port {port}: expected 0..65535 (0: any free port)")
+
+
+def parse_rates(items) -> dict[str, float]:
+    """``["ATTITUDE=100", ...]`` (command line) -> {name: Hz}; 0 switches a stream off."""
+    rates = {}
+    for item in items or ():
+        name, sep, raw = item.partition("=")
+        name = name.strip().upper()
+        if not sep or name not in DEFAULT_RATES_HZ:
+            raise ValueError(f"--monitor-rate {item!r}: expected MESSAGE=HZ with MESSAGE one of "
+                             f"{', '.join(DEFAULT_RATES_HZ)}")
+        try:
+            hz = float(raw)
+        except ValueError:
+            raise ValueError(f"--monitor-rate {item!r}: {raw!r} is not a number of Hz") from None
+        if not (math.isfinite(hz) and 0.0 <= hz <= 1000.0):
+            raise ValueError(f"--monitor-rate {item!r}: expected 0..1000 Hz")
+        rates[name] = hz
+    return rates
+
+
+def _scaled_int(value: float, scale: float, lo: int, hi: int, unknown: int) -> int:
+    """round(value * scale) clamped to the field's range; ``unknown`` for NaN (NaN never reaches int())."""
+    if not math.isfinite(value):
+        return unknown
+    return int(min(max(round(value * scale), lo), hi))
+
+
+@dataclass
+class MonitorStats:
+    received: int = 0           # MAVLink messages parsed
+    malformed: int = 0          # datagrams (or parts) that were not MAVLink
+    sent: int = 0
+    param_sets: int = 0
+    param_refused: int = 0
+
+
+@dataclass
+class _Stream:
+    default_us: int             # 0: off by default
+    interval_us: int
+    next_us: int = 0
+
+
+class MonitorLink:
+    """One vehicle's monitoring endpoint (module docstring)."""
+
+    def __init__(self, airframe, *, home: Home | None = None, params: ParamTable | None = None, port: int = 0,
+                 host: str = "127.0.0.1", sysid: int = SYSID_BASE, rates: dict[str, float] | None = None,
+                 targets=(), faults=None, energy_j=None, tlog=None, log=print):
+        check_identity(sysid, port)
+        self.airframe = airframe
+        self.n_rotors = len(airframe.rotors)
+        self.home = home or Home()
+        self.projection = MapProjection(self.home.lat_deg, self.home.lon_deg)
+        self.params = params or ParamTable()
+        self.sysid = sysid
+        self.faults = faults                  # plant.faults (motor_failed -> ESC_INFO), optional
+        self.energy_j = energy_j              # callable: energy drawn from the battery (J), optional
+        self.tlog = tlog                      # callable(frame bytes, sim time us), optional
+        self.log = log
+        self.stats = MonitorStats()
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
+        self.mav_type = MAV_TYPES.get(self.n_rotors, mavlink.MAV_TYPE_GENERIC)
+        self.streams: dict[str, _Stream] = {}
+        all_rates = dict(DEFAULT_RATES_HZ, **(rates or {}))
+        for name, hz in all_rates.items():
+            us = round(1e6 / hz) if hz > 0 else 0
+            self.streams[name] = _Stream(us, us)
+        self._once: set[str] = set()
+        self._esc_counter = 0
+        self._truth: Truth | None = None
+        self._last_sim_us = -1
+        self._last_heartbeat_wall = 0.0
+        self._send_lock = threading.Lock()
+        self.peers: list[tuple[str, int]] = []
+        self.targets = [tuple(t) for t in targets]
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as e:
+            self.sock.close()
+            raise OSError(e.errno, f"monitor: cannot bind UDP {host}:{port}: {e.strerror}") from None
+        self.endpoint = self.sock.getsockname()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._receive_loop, name=f"monitor-{sysid}", daemon=True)
+        self._thread.start()
+
+    # -- sending ---------------------------------------------------------------------------------
+    def _sim_us(self) -> int:
+        return self._truth.time_us if self._truth is not None else 0
+
+    def _send(self, msg, to=None) -> None:
+        with self._send_lock:
+            frame = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            if self.tlog is not None:
+                self.tlog(frame, self._sim_us())
+            for addr in ([to] if to is not None else self.peers + self.targets):
+                try:
+                    self.sock.sendto(frame, addr)
+                except OSError:
+                    pass                      # a peer that went away: UDP, nothing to do
+            self.stats.sent += 1
+
+    def _statustext(self, severity: int, text: str, to=None) -> None:
+        self._send(self.mav.statustext_encode(severity, text[:50].encode()), to)
+
+    def publish(self, truth: Truth) -> None:
+        """The state after a step: send every stream that is due in sim time (daemon thread)."""
+        t = truth.time_us
+        if t < self._last_sim_us:             # the plant was reset: streams start over
+            for s in self.streams.values():
+                s.next_us = 0
+        self._truth = truth
+        self._last_sim_us = t
+        for name, s in self.streams.items():
+            due = s.interval_us > 0 and t >= s.next_us
+            if due or name in self._once:
+                self._once.discard(name)
+                self._send_stream(name, truth)
+                if due:
+                    s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
+
+    def _send_stream(self, name: str, tr: Truth) -> None:
+        for msg in getattr(self, "_msg_" + name.lower())(tr):
+            self._send(msg)
+        if name == "HEARTBEAT":
+            self._last_heartbeat_wall = time.monotonic()
+
+    def _msg_heartbeat(self, tr: Truth):
+        state = mavlink.MAV_STATE_STANDBY if tr.on_ground else mavlink.MAV_STATE_ACTIVE
+        yield self.mav.heartbeat_encode(self.mav_type, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, state)
+
+    def _msg_sys_status(self, tr: Truth):
+        yield self.mav.sys_status_encode(
+            0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
+            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
+            _scaled_int(tr.battery_soc, 100, 0, 100, -1), 0, min(self.stats.malformed, UINT16_MAX), 0, 0, 0, 0)
+
+    def _msg_attitude(self, tr: Truth):
+        roll, pitch, yaw = euler_from_quaternion(tr.quaternion_wxyz)
+        w = tr.angular_velocity_frd_rad_s
+        yield self.mav.attitude_encode(tr.time_us // 1000 & 0xFFFFFFFF, roll, pitch, yaw, w[0], w[1], w[2])
+
+    def _msg_attitude_quaternion(self, tr: Truth):
+        q, w = tr.quaternion_wxyz, tr.angular_velocity_frd_rad_s
+        yield self.mav.attitude_quaternion_encode(tr.time_us // 1000 & 0xFFFFFFFF, q[0], q[1], q[2], q[3],
+                                                  w[0], w[1], w[2])
+
+    def _msg_local_position_ned(self, tr: Truth):
+        p, v = tr.position_ned_m, tr.velocity_ned_m_s
+        yield self.mav.local_position_ned_encode(tr.time_us // 1000 & 0xFFFFFFFF, p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _msg_global_position_int(self, tr: Truth):
+        p, v = tr.position_ned_m, tr.velocity_ned_m_s
+        lat, lon = self.projection.reproject(float(p[0]), float(p[1]))
+        yaw = euler_from_quaternion(tr.quaternion_wxyz)[2]
+        yield self.mav.global_position_int_encode(
+            tr.time_us // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
+            _scaled_int(tr.altitude_amsl_m, 1000, -2 ** 31, 2 ** 31 - 1, 0), _scaled_int(-p[2], 1000, -2 ** 31, 2 ** 31 - 1, 0),
+            *(_scaled_int(c, 100, -32768, 32767, 0) for c in v), round(math.degrees(yaw) * 100) % 36000)
+
+    def _msg_battery_status(self, tr: Truth):
+        mv = _scaled_int(tr.battery_voltage_v, 1000, 0, 2 * (UINT16_MAX - 1), UINT16_MAX)
+        cells = [UINT16_MAX] * 10
+        if mv == UINT16_MAX:
+            pass
+        elif mv > UINT16_MAX - 1:             # common.xml: cell 0 at UINT16_MAX - 1, the rest in cell 1
+            cells[0], cells[1] = UINT16_MAX - 1, mv - (UINT16_MAX - 1)
+        else:
+            cells[0] = mv
+        soc = tr.battery_soc
+        state = (mavlink.MAV_BATTERY_CHARGE_STATE_UNDEFINED if not math.isfinite(soc) else
+                 mavlink.MAV_BATTERY_CHARGE_STATE_OK if soc > 0.2 else mavlink.MAV_BATTERY_CHARGE_STATE_LOW
+                 if soc > 0.1 else mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL if soc > 0.05
+                 else mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY)
+        energy = self.energy_j() if self.energy_j is not None else math.nan
+        yield self.mav.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, INT16_MAX, cells,
+            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
+            _scaled_int(tr.battery_consumed_mah, 1, -2 ** 31, 2 ** 31 - 1, -1),
+            _scaled_int(energy, 0.01, -2 ** 31, 2 ** 31 - 1, -1), _scaled_int(soc, 100, 0, 100, -1), 0, state)
+
+    def _esc_groups(self):
+        for first in range(0, self.n_rotors, 4):
+            yield first, list(range(first, min(first + 4, self.n_rotors)))
+
+    def _msg_esc_status(self, tr: Truth):
+        rpm = tr.rotor_speed_rad_s * 60.0 / (2.0 * math.pi)
+        v = tr.battery_voltage_v if math.isfinite(tr.battery_voltage_v) else 0.0
+        for first, idx in self._esc_groups():
+            pad = [0] * (4 - len(idx))
+            yield ESC_STATUS(first, tr.time_us, [round(float(rpm[i])) for i in idx] + pad, [v] * len(idx) + pad,
+                             [float(tr.motor_current_a[i]) if math.isfinite(tr.motor_current_a[i]) else 0.0
+                              for i in idx] + pad)
+
+    def _msg_esc_info(self, tr: Truth):
+        failed = np.asarray(self.faults.motor_failed, bool) if self.faults is not None else np.zeros(self.n_rotors, bool)
+        for first, idx in self._esc_groups():
+            pad = [0] * (4 - len(idx))
+            online = sum(1 << k for k, i in enumerate(idx) if not failed[i])
+            flags = [ESC_FAILURE_GENERIC if failed[i] else 0 for i in idx] + pad
+            self._esc_counter = (self._esc_counter + 1) % (UINT16_MAX + 1)
+            yield ESC_INFO(first, tr.time_us, self._esc_counter, self.n_rotors, ESC_CONNECTION_TYPE_PPM, online,
+                           flags, [0, 0, 0, 0], [INT16_MAX] * 4)
+
+    def _msg_named_value_float(self, tr: Truth):
+        for k, angle in enumerate(tr.servo_angle_rad):
+            yield self.mav.named_value_float_encode(tr.time_us // 1000 & 0xFFFFFFFF, f"SRV{k + 1}_DEG".encode(),
+                                                    math.degrees(angle))
+
+    def _msg_wind_cov(self, tr: Truth):
+        w = tr.wind_ned_m_s
+        yield self.mav.wind_cov_encode(tr.time_us, w[0], w[1], w[2], 0.0, 0.0, tr.altitude_amsl_m, 0.0, 0.0)
+
+    # -- receiving -------------------------------------------------------------------------------
+    def _receive_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                ready, _, _ = select.select([self.sock], [], [], 0.2)
+            except (OSError, ValueError):
+                return                         # socket closed
+            if ready:
+                try:
+                    data, addr = self.sock.recvfrom(65536)
+                except OSError:
+                    if self._closed.is_set():
+                        return
+                    continue
+                self._datagram(data, addr)
+            if self._truth is not None and time.monotonic() - self._last_heartbeat_wall > 1.0:
+                self._send_stream("HEARTBEAT", self._truth)
+
+    def _datagram(self, data: bytes, addr) -> None:
+        if addr not in self.peers:
+            self.peers.append(addr)
+            del self.peers[:-MAX_PEERS]
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:                      # pymavlink raises on some corrupt frames despite robust parsing
+            self.stats.malformed += 1
+            return
+        if not msgs:                           # garbage, or a truncated frame
+            self.stats.malformed += 1
+        for m in msgs:
+            if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
+                self.stats.malformed += 1
+                continue
+            self.stats.received += 1
+            if self.tlog is not None:
+                with self._send_lock:
+                    self.tlog(m.get_msgbuf(), self._sim_us())
+            try:
+                self._handle(m, addr)
+            except (ValueError, UnicodeDecodeError, TypeError):
+                self.stats.malformed += 1
+
+    def _for_us(self, m) -> bool:
+        return getattr(m, "target_system", 0) in (0, self.sysid)
+
+    def _handle(self, m, addr) -> None:
+        kind = m.get_type()
+        if kind == "PARAM_REQUEST_LIST" and self._for_us(m):
+            for i, name in enumerate(self.params.names):
+                self._param_value(name, i, addr)
+        elif kind == "PARAM_REQUEST_READ" and self._for_us(m):
+            self._param_read(m, addr)
+        elif kind == "PARAM_SET" and self._for_us(m):
+            self._param_set(m, addr)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(m):
+            self._command(m, addr)
+        elif kind == "MISSION_REQUEST_LIST" and self._for_us(m):
+            self._send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
+                                                     getattr(m, "mission_type", 0)), addr)
+
+    @staticmethod
+    def _param_name(raw) -> str:
+        if isinstance(raw, bytes):
+            raw = raw.decode("ascii")
+        return raw.split("\x00", 1)[0]
+
+    def _param_value(self, name: str, index: int, to) -> None:
+        self._send(self.mav.param_value_encode(name.encode(), self.params.value(name), mavlink.MAV_PARAM_TYPE_REAL32,
+                                               len(self.params), index), to)
+
+    def _param_read(self, m, addr) -> None:
+        names = self.params.names
+        if 0 <= m.param_index < len(names):
+            self._param_value(names[m.param_index], m.param_index, addr)
+            return
+        name = self._param_name(m.param_id)
+        if name in self.params:
+            self._param_value(name, self.params.index(name), addr)
+        else:
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}", addr)
+
+    def _param_set(self, m, addr) -> None:
+        name = self._param_name(m.param_id)
+        if name not in self.params:
+            self.stats.param_refused += 1
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"no parameter {name!r}", addr)
+            return
+        try:
+            self.params.request(name, m.param_value)
+            self.stats.param_sets += 1
+        except ParamError as e:
+            self.stats.param_refused += 1
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, str(e), addr)
+        self._param_value(name, self.params.index(name), None)      # new or old value, to every peer
+
+    def _command(self, m, addr) -> None:
+        cmd = m.command
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if cmd in (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+                   mavlink.MAV_CMD_REQUEST_MESSAGE):
+            name = NAMES_BY_ID.get(int(m.param1)) if math.isfinite(m.param1) else None
+            if name is None:
+                result = mavlink.MAV_RESULT_DENIED
+            elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                result = self._set_interval(name, m.param2)
+            elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+                s = self.streams[name]
+                self._send(self.mav.message_interval_encode(MESSAGE_IDS[name], s.interval_us or -1), addr)
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                self._once.add(name)
+                result = mavlink.MAV_RESULT_ACCEPTED
+        self._send(self.mav.command_ack_encode(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()), addr)
+
+    def _set_interval(self, name: str, interval_us: float) -> int:
+        s = self.streams[name]
+        if not math.isfinite(interval_us) or interval_us < -1 or interval_us > 60e6:
+            return mavlink.MAV_RESULT_DENIED
+        s.interval_us = 0 if interval_us == -1 else s.default_us if interval_us == 0 else round(interval_us)
+        s.next_us = 0
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._thread.join(2.0)
+        self.sock.close()

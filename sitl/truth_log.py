@@ -1,0 +1,152 @@
+"""The truth log of a run: a MAVLink .tlog of the monitoring stream, a CSV of the plant's state, run.json.
+
+A log directory (``<base>/<UTC date-time>-<airframe>-<instance>/``) holds
+- ``monitor.tlog``: every MAVLink frame the monitoring link sent or accepted, each preceded by its
+  time as a big-endian uint64 of microseconds since the Unix epoch (the format MAVProxy writes and
+  pymavlink's ``mavutil.mavlink_connection(path)`` / mavlogdump.py / MAVExplorer read). The time is
+  the run's wall-clock start plus the *sim* time, so replay tools show sim time.
+- ``truth.csv``: one row per ``rate_hz`` of sim time (0: every step): position, velocity, quaternion,
+  Euler angles, body rates, acceleration, specific force, air density, altitude, wind, ground
+  contact, battery voltage/current/SOC/consumed charge, and per rotor its speed (rpm), thrust, DC
+  current and, where the fidelity has them, phase currents (``switching``) or the line current of
+  the DC-equivalent motor (``averaged``); per servo its angle.
+- ``run.json``: airframe, fidelity, start time, the monitoring endpoint and every parameter change
+  (time, name, value, source).
+"""
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import propulsion
+from .rotations import euler_from_quaternion
+from .types import Truth
+
+TLOG_NAME, CSV_NAME, RUN_NAME = "monitor.tlog", "truth.csv", "run.json"
+
+
+def make_log_dir(base, airframe_name: str, instance: int = 0) -> Path:
+    """A new directory for one run under base (created; a suffix keeps runs in the same second apart)."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    root = Path(base)
+    for k in range(1000):
+        path = root / f"{stamp}-{airframe_name}-{instance}" if k == 0 else root / f"{stamp}-{airframe_name}-{instance}.{k}"
+        try:
+            path.mkdir(parents=True)
+            return path
+        except FileExistsError:
+            continue
+    raise OSError(f"{root}: cannot create a new log directory")
+
+
+def csv_columns(airframe, fidelity: str) -> list[str]:
+    cols = ["time_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s", "qw", "qx", "qy", "qz",
+            "roll_deg", "pitch_deg", "yaw_deg", "p_rad_s", "q_rad_s", "r_rad_s", "an_m_s2", "ae_m_s2", "ad_m_s2",
+            "fx_m_s2", "fy_m_s2", "fz_m_s2", "air_density_kg_m3", "altitude_amsl_m", "wind_n_m_s", "wind_e_m_s",
+            "wind_d_m_s", "on_ground", "battery_v", "battery_a", "battery_soc", "battery_mah"]
+    for i in range(1, len(airframe.rotors) + 1):
+        cols += [f"rotor{i}_rpm", f"rotor{i}_thrust_n", f"rotor{i}_dc_a"]
+        if fidelity == "switching":
+            cols += [f"rotor{i}_phase_a_a", f"rotor{i}_phase_b_a", f"rotor{i}_phase_c_a"]
+        elif fidelity == "averaged":
+            cols += [f"rotor{i}_line_a"]
+    cols += [f"servo{k}_deg" for k in range(1, len(airframe.servos) + 1)]
+    return cols
+
+
+class TruthLog:
+    """Writes one run's log directory (module docstring)."""
+
+    def __init__(self, directory, plant, *, rate_hz: float = 50.0, info: dict | None = None):
+        if not (math.isfinite(rate_hz) and rate_hz >= 0):
+            raise ValueError(f"log rate {rate_hz!r}: expected Hz >= 0 (0: every step)")
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.plant = plant
+        self.interval_us = round(1e6 / rate_hz) if rate_hz > 0 else 0
+        self.start_epoch_us = int(time.time() * 1e6)
+        self.fidelity = plant.fidelity
+        self.info = {"airframe": plant.airframe.name, "airframe_file": str(plant.airframe.path),
+                     "fidelity": plant.fidelity, "start_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+                     "csv_rate_hz": rate_hz, **(info or {}), "events": []}
+        self._tlog = open(self.dir / TLOG_NAME, "wb")
+        self._csv_file = open(self.dir / CSV_NAME, "w", newline="")
+        self._csv = csv.writer(self._csv_file)
+        self._csv.writerow(csv_columns(plant.airframe, plant.fidelity))
+        self._next_us = 0
+        self._last_us = -1
+        self.closed = False
+
+    @property
+    def tlog_path(self) -> Path:
+        return self.dir / TLOG_NAME
+
+    @property
+    def csv_path(self) -> Path:
+        return self.dir / CSV_NAME
+
+    def write_frame(self, frame: bytes, sim_us: int) -> None:
+        """One MAVLink frame into the .tlog (the monitoring link calls this for every frame)."""
+        if not self.closed:
+            self._tlog.write(struct.pack(">Q", self.start_epoch_us + int(sim_us)) + bytes(frame))
+
+    def event(self, time_us: int, name: str, value: float, source: str) -> None:
+        self.info["events"].append({"time_s": time_us * 1e-6, "name": name, "value": value, "source": source})
+
+    def record(self, truth: Truth) -> None:
+        """A CSV row if one is due at this sim time (rows restart after a plant reset)."""
+        t = truth.time_us
+        if t < self._last_us:
+            self._next_us = 0
+        self._last_us = t
+        if self.closed or t < self._next_us:
+            return
+        self._next_us = t + self.interval_us if self.interval_us else t
+        roll, pitch, yaw = euler_from_quaternion(truth.quaternion_wxyz)
+        row = [f"{t * 1e-6:.6f}"]
+        values = [*truth.position_ned_m, *truth.velocity_ned_m_s, *truth.quaternion_wxyz, math.degrees(roll),
+                  math.degrees(pitch), math.degrees(yaw), *truth.angular_velocity_frd_rad_s,
+                  *truth.acceleration_ned_m_s2, *truth.specific_force_frd_m_s2, truth.air_density_kg_m3,
+                  truth.altitude_amsl_m, *truth.wind_ned_m_s, int(truth.on_ground), truth.battery_voltage_v,
+                  truth.battery_current_a, truth.battery_soc, truth.battery_consumed_mah]
+        thrusts = self.plant.thrusts_n
+        drive = self.plant.drive_state
+        rpm = truth.rotor_speed_rad_s * 60.0 / (2.0 * math.pi)
+        for i in range(len(rpm)):
+            values += [rpm[i], thrusts[i], truth.motor_current_a[i]]
+            if self.fidelity == "switching":
+                values += list(drive[i, propulsion.IA:propulsion.IC + 1])
+            elif self.fidelity == "averaged":
+                values.append(drive[i, propulsion.IA])
+        values += list(np.degrees(truth.servo_angle_rad))
+        row += [f"{float(v):.7g}" for v in values]
+        self._csv.writerow(row)
+
+    def flush(self) -> None:
+        self._tlog.flush()
+        self._csv_file.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._tlog.close()
+        self._csv_file.close()
+        (self.dir / RUN_NAME).write_text(json.dumps(self.info, indent=1))
+
+
+def read_csv(path) -> dict[str, np.ndarray]:
+    """A truth.csv as columns of floats (NaN where a cell is empty or 'nan')."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = [[float(x) if x else math.nan for x in r] for r in reader if r]
+    data = np.array(rows, float).reshape(len(rows), len(header))
+    return {name: data[:, k] for k, name in enumerate(header)}
