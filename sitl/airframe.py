@@ -152,10 +152,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "min_duty": Key("float", required=False, low=0.0, high=1.0, default=0.0,
                         doc="PWM duty just above the dead band"),
         "max_duty": Key("float", required=False, low=0.0, high=1.0, default=1.0, doc="PWM duty at throttle 1"),
+        "duty_curve": Key("floats", required=False, low=0.0, high=1.0, length=11, default=[],
+                          doc="duty at 11 evenly spaced throttles from the dead band to 1 (replaces "
+                              "min_duty/max_duty; a measured ESC's map)"),
         "duty_slew_per_s": Key("float", required=False, low=0.0, high=1e6, default=0.0,
                                doc="ramp: largest duty change per second (0 = no ramp)"),
         "timing_advance_deg": Key("float", required=False, low=0.0, high=30.0, default=0.0,
-                                  doc="commutation advance, electrical degrees"),
+                                  doc="commutation advance, electrical degrees (switching level only)"),
+        "quiescent_current_a": Key("float", required=False, low=0.0, high=5.0, default=0.0,
+                                   doc="DC current the ESC draws for itself (MCU, gate drivers, switching)"),
         "source": Key("str", required=False, default=""),
     },
     # Li-Po battery, seed 1 eq. 38-43 (battery.py)
@@ -376,6 +381,9 @@ def _cross_checks(sec: dict, problems: list[str]) -> None:
     esc = sec.get("esc", {})
     if esc and esc.get("min_duty", 0.0) >= esc.get("max_duty", 1.0):
         problems.append(f"esc.max_duty: expected more than esc.min_duty = {esc['min_duty']}")
+    curve = esc.get("duty_curve") or []
+    if curve and (curve[1] <= curve[0] or any(b < a for a, b in zip(curve, curve[1:]))):
+        problems.append(f"esc.duty_curve: expected duties that rise from the first point and never fall, got {curve}")
     bat = sec.get("battery", {})
     soc, ocv = bat.get("cell_ocv_soc"), bat.get("cell_ocv_v")
     if soc is not None and ocv is not None:

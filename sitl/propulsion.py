@@ -26,8 +26,9 @@ The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2
 
 Arrays shared with the kernel:
 - drive_state[n_rotors, DRIVE_STATE_SIZE]: column W the rotor speed (rad/s, >= 0), then the phase
-  currents (A; the averaged level keeps its line current in IA), electrical angle, ESC duty, and
-  energy meters (J): copper loss, friction, shaft (aerodynamic) work, energy drawn by the ESC.
+  currents (A; the averaged level keeps its mean torque current in IA and its periodic sector
+  state in IC), electrical angle, ESC duty, and energy meters (J): copper loss, friction, shaft
+  (aerodynamic) work, energy drawn by the ESC, of which its own quiescent draw (E_ESC).
 - battery_state[BATTERY_STATE_SIZE]: see battery.py.
 - out[2 n_rotors + 4]: out[:n] mean rotor acceleration (rad/s^2); out[n] battery terminal voltage
   (V); out[n + 1] battery current (A); out[n + 2] SOC; out[n + 3] consumed charge (mAh);
@@ -45,7 +46,7 @@ from . import battery
 from .battery import S_CHARGE, S_CURRENT, S_SOC, S_URC, S_VOLTAGE
 from .bldc_motor import (back_emf_shapes, back_emf_shapes_one, exponential_current, mean_current, shaft_speed_step, square_integral,
                          torque)
-from .esc import duty_to_throttle, ramp, sector, throttle_to_duty
+from .esc import CURVE_POINTS, duty_curve, duty_to_throttle, ramp, sector, throttle_to_duty
 from .inverter import ALL_KNOWN, NO_PATH, commutation, dc_current, leg_voltages
 
 LEVELS = {"mechanical": 0, "first_order": 1, "averaged": 2, "switching": 3}
@@ -53,9 +54,10 @@ MECHANICAL, FIRST_ORDER, AVERAGED, SWITCHING = 0, 1, 2, 3
 
 # drive_params columns (one row per rotor)
 (FO_SLOPE, FO_OFFSET, FO_TAU, FO_EFF, R_PH, L_PH, KE, POLE_PAIRS, DAMPING, FRICTION, INERTIA, DEAD_BAND,
- MIN_DUTY, MAX_DUTY, SLEW, ADVANCE, H_SWITCH, H_AVG, DRIVE_PARAM_SIZE) = range(19)
+ SLEW, ADVANCE, H_SWITCH, H_AVG, QUIESCENT, CURVE) = range(18)
+DRIVE_PARAM_SIZE = CURVE + CURVE_POINTS   # CURVE ...: the ESC's duty curve (esc.py)
 # drive_state columns
-W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, DRIVE_STATE_SIZE = range(11)
+W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, E_ESC, DRIVE_STATE_SIZE = range(12)
 BATTERY_STATE_SIZE = battery.STATE_SIZE
 # switching: the bus voltage is held over intervals of at most this (s)
 BUS_INTERVAL_S = 2.5e-4
@@ -114,10 +116,10 @@ def build_propulsion(airframe, fidelity: str | None = None) -> PropulsionModel:
         p[:, DAMPING] = mot["viscous_damping_n_m_s_rad"]
         p[:, FRICTION] = mot["friction_torque_n_m"]
         p[:, DEAD_BAND] = esc.get("throttle_dead_band", 0.0)
-        p[:, MIN_DUTY] = esc.get("min_duty", 0.0)
-        p[:, MAX_DUTY] = esc.get("max_duty", 1.0)
+        p[:, CURVE:CURVE + CURVE_POINTS] = duty_curve(esc)
         p[:, SLEW] = esc.get("duty_slew_per_s", 0.0)
         p[:, ADVANCE] = math.radians(esc.get("timing_advance_deg", 0.0))
+        p[:, QUIESCENT] = esc.get("quiescent_current_a", 0.0)
         p[:, H_SWITCH] = pro["electrical_substep_s"]
         p[:, H_AVG] = pro["averaged_substep_s"]
     bat = airframe.sections.get("battery")
@@ -182,7 +184,8 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
         raise ValueError(f"the battery cannot deliver {power:.0f} W (E = {e:.2f} V, R_S = {rs:.4f} ohm)")
     v = 0.5 * (e + math.sqrt(disc))
     duty = (k_line * w + r_line * i) / v
-    return duty_to_throttle(duty, p[:, DEAD_BAND], p[:, MIN_DUTY], p[:, MAX_DUTY])
+    return np.array([duty_to_throttle(duty[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])
+                     for r in range(len(duty))])
 
 
 @njit(cache=True)
@@ -372,7 +375,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         v_last = battery_state[S_VOLTAGE] if battery_state[S_VOLTAGE] > 0.0 else e_oc
         slope = 0.0
         for r in range(n):
-            target, on[r] = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, MIN_DUTY], p[r, MAX_DUTY])
+            target, on[r] = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])
             d = ramp(drive_state[r, DUTY], target, p[r, SLEW], h) if on[r] else 0.0
             drive_state[r, DUTY] = d
             slope += d * d / (2.0 * p[r, R_PH])
@@ -381,6 +384,8 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         for r in range(n):
             w = drive_state[r, W]
             i_t, i_dc, copper, peak = _averaged_drive(on[r], drive_state[r, DUTY], v, w, p[r], drive_state[r, IC])
+            i_dc += p[r, QUIESCENT]
+            drive_state[r, E_ESC] += v * p[r, QUIESCENT] * h
             total += i_dc
             esc_charge[r] += i_dc * h
             w1, m_fric, m_aero = shaft_speed_step(w, 2.0 * p[r, KE] * i_t, load_coef[r], p[r, DAMPING],
@@ -415,10 +420,10 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     t = 0.0
     charge = 0.0
     half = 0.5 * v_dd
+    target, on = throttle_to_duty(throttle, p[DEAD_BAND], p[CURVE:CURVE + CURVE_POINTS])
     while span - t > 1e-12:
         h = span - t
         w = ds[W]
-        target, on = throttle_to_duty(throttle, p[DEAD_BAND], p[MIN_DUTY], p[MAX_DUTY])
         k, rest = sector(ds[THETA], p[ADVANCE])
         high, low = commutation(k)
         w_e = pp * w
@@ -543,13 +548,15 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         v_last = battery_state[S_VOLTAGE] if battery_state[S_VOLTAGE] > 0.0 else e_oc
         slope = 0.0
         for r in range(n):
-            d = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, MIN_DUTY], p[r, MAX_DUTY])[0]
+            d = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])[0]
             slope += d * d / (2.0 * p[r, R_PH])
         v_dd = max((e_oc - rs * (battery_state[S_CURRENT] - slope * v_last)) / (1.0 + rs * slope), 0.0)
         total = 0.0
         for r in range(n):
             q = _switching_interval(drive_state[r], command[r], load_coef[r], span, v_dd, p[r], f, e, i, i1,
-                                    i_avg, u_x, v, up)
+                                    i_avg, u_x, v, up) + p[r, QUIESCENT] * span
+            drive_state[r, E_ESC] += v_dd * p[r, QUIESCENT] * span
+            drive_state[r, E_DC] += v_dd * p[r, QUIESCENT] * span
             esc_charge[r] += q
             total += q / span
         battery.step(battery_state, total, v_dd, span, battery_params)
