@@ -231,7 +231,9 @@ class _Tcp:
             self.conn = None
 
     def close(self) -> None:
-        self.drop()
+        """May run in another thread than the loop: close the sockets, keep the attributes."""
+        if self.conn is not None:
+            self.conn.close()
         self.server.close()
 
 
@@ -345,6 +347,14 @@ class Px4Link:
             self._end_session("PX4 closed the connection")
 
     def next_step(self) -> StepRequest | None:
+        try:
+            return self._next_step()
+        except (OSError, ValueError):
+            if self._closed:          # closed from another thread while waiting (shutdown)
+                return None
+            raise
+
+    def _next_step(self) -> StepRequest | None:
         while not self._closed:
             if not self._connected:
                 if not self.transport.accept(0.2):

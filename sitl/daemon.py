@@ -197,6 +197,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     mission = demo_mission() if mission is None else mission
     track: list = []
     last_print = [-1.0]
+    rest = plant.truth().position_ned_m.copy()
 
     def on_step(truth):
         track.append((truth.time_us, truth.position_ned_m.copy(), truth.quaternion_wxyz.copy(),
@@ -204,7 +205,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         t = truth.time_us * 1e-6
         if t - last_print[0] >= 2.0:
             last_print[0] = t
-            p = truth.position_ned_m
+            p = truth.position_ned_m - rest
             log(f"t {t:6.1f} s  north {p[0]:6.2f}  east {p[1]:6.2f}  up {-p[2]:5.2f} m  "
                 f"battery {truth.battery_voltage_v:5.2f} V")
 
