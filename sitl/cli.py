@@ -219,13 +219,53 @@ def add_px4_airframe(sub) -> None:
     p.set_defaults(func=cmd_px4_airframe)
 
 
+# --- sitl thrust-stand (electrical plant, thrust_stand.py) ---------------------------------------
+def cmd_thrust_stand(args) -> int:
+    from .thrust_stand import COLUMNS, parse_throttle_range, run_thrust_stand
+    try:
+        throttles = parse_throttle_range(args.throttle)
+        rows = run_thrust_stand(load_airframe(resolve_airframe_path(args.airframe)), throttles, rotor=args.rotor,
+                                voltage_v=args.voltage, use_battery=args.voltage is None, fidelity=args.fidelity)
+    except ValueError as e:
+        print(f"sitl thrust-stand: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rows))
+    elif args.csv:
+        print(",".join(COLUMNS))
+        for r in rows:
+            print(",".join(f"{r[c]:.6g}" for c in COLUMNS))
+    else:
+        print(" throttle    rpm  thrust N  thrust gf  torque Nm  current A  voltage V  P_el W  P_shaft W  eff")
+        for r in rows:
+            print(f"  {r['throttle']:6.3f} {r['rpm']:7.0f} {r['thrust_n']:9.3f} {r['thrust_gf']:10.1f} "
+                  f"{r['torque_nm']:10.4f} {r['current_a']:10.3f} {r['voltage_v']:10.3f} {r['electrical_power_w']:7.1f} "
+                  f"{r['shaft_power_w']:10.1f} {r['efficiency']:5.3f}")
+    return 0
+
+
+def add_thrust_stand(sub) -> None:
+    p = sub.add_parser("thrust-stand", help="one rotor to steady state at each throttle: rpm, thrust, current, power")
+    _airframe_arg(p)
+    p.add_argument("--rotor", type=int, default=0, help="rotor index in the airframe file (default 0)")
+    supply = p.add_mutually_exclusive_group()
+    supply.add_argument("--voltage", type=float, help="stiff bench supply of this voltage (default: the battery)")
+    supply.add_argument("--battery", action="store_true", help="the airframe's battery at its initial state")
+    p.add_argument("--throttle", default="0.1:1.0:0.1", help="START:STOP:STEP or one value (default 0.1:1.0:0.1)")
+    p.add_argument("--fidelity", choices=("first_order", "averaged", "switching"), help="default: the airframe's")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true")
+    out.add_argument("--csv", action="store_true")
+    p.set_defaults(func=cmd_thrust_stand)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (add_airframe, add_trim, add_bench):
         add(sub)
     add_ardupilot_params(sub)
-    for add in (add_run, add_demo, add_px4_airframe):
+    for add in (add_run, add_demo, add_px4_airframe, add_thrust_stand):
         add(sub)
     return parser
 
