@@ -176,6 +176,7 @@ def ardupilot_outputs(airframe: Airframe) -> ArduPilotOutputs:
 # --- the parameter file -------------------------------------------------------------------------
 # ArduCopter's defaults for the motor range (AP_MotorsMulticopter var_info; notes section 4)
 SPIN_ARM, SPIN_MIN, SPIN_MAX = 0.10, 0.15, 0.95
+THST_HOVER_MIN, THST_HOVER_MAX = 0.125, 0.6875    # AP_MOTORS_THST_HOVER_MIN/MAX (AP_MotorsMulticopter.h)
 SPIN_MARGIN = 0.03          # MOT_SPIN_MIN guidance: the throttle where the rotors start, plus 0.03
 PARM_DIR = Path(__file__).resolve().parent.parent / "ardupilot"
 
@@ -291,7 +292,10 @@ def generate_params(airframe: Airframe) -> list[Param]:
         Param("MOT_SPIN_MIN", curve.spin_min, f"rotors start at throttle {curve.start_throttle:.3f}"),
         Param("MOT_SPIN_MAX", SPIN_MAX),
         Param("MOT_THST_EXPO", curve.expo, "least-squares fit of the plant's static thrust curve"),
-        Param("MOT_THST_HOVER", curve.hover_thrust, f"hover trim throttle {curve.hover_throttle:.4f}"),
+        Param("MOT_THST_HOVER", min(max(curve.hover_thrust, THST_HOVER_MIN), THST_HOVER_MAX),
+              f"hover trim throttle {curve.hover_throttle:.4f}, thrust fraction {curve.hover_thrust:.3f}"
+              + ("" if THST_HOVER_MIN <= curve.hover_thrust <= THST_HOVER_MAX else
+                 f" (ArduPilot clamps it to [{THST_HOVER_MIN}, {THST_HOVER_MAX}])")),
         Param("MOT_HOVER_LEARN", 2, "learn and save the hover thrust"),
     ]
     volts = rest_battery_voltage(airframe)

@@ -18,7 +18,7 @@ from sitl.ardupilot_params import (MOTOR_LAYOUTS, ardupilot_outputs, generate_pa
                                    thrust_curve)
 
 ROOT = Path(__file__).resolve().parent.parent
-FLYABLE = ["tricopter", "quad_x", "quad_plus", "hexa_plus"]
+FLYABLE = ["tricopter", "quad_x", "quad_plus", "hexa_plus", "quad_x_5inch"]
 
 
 def raw(name: str) -> dict:
