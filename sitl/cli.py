@@ -200,22 +200,27 @@ def add_demo(sub) -> None:
 
 
 def cmd_px4_airframe(args) -> int:
+    from .airframe import shipped_airframes
     from .px4_airframe import REPO_DIR, file_name, generate
-    a = load_airframe(resolve_airframe_path(args.file))
-    text = generate(a)
-    if args.write:
-        REPO_DIR.mkdir(parents=True, exist_ok=True)
-        (REPO_DIR / file_name(a)).write_text(text)
-        print(REPO_DIR / file_name(a))
-    else:
-        print(text, end="")
+    names = args.files or [str(p) for p in shipped_airframes()]
+    for name in names:
+        a = load_airframe(resolve_airframe_path(name))
+        if "px4" not in a.sections and not args.files:
+            continue
+        text = generate(a)
+        if args.write:
+            REPO_DIR.mkdir(parents=True, exist_ok=True)
+            (REPO_DIR / file_name(a)).write_text(text)
+            print(REPO_DIR / file_name(a))
+        else:
+            print(text, end="")
     return 0
 
 
 def add_px4_airframe(sub) -> None:
     p = sub.add_parser("px4-airframe", help="the PX4 posix airframe file (control allocation) of an airframe")
-    _airframe_arg(p, flag=False)
-    p.add_argument("--write", action="store_true", help="write it to px4/airframes/ instead of printing it")
+    p.add_argument("files", nargs="*", help="airframe files or shipped names (default: every shipped one)")
+    p.add_argument("--write", action="store_true", help="write them to px4/airframes/ instead of printing")
     p.set_defaults(func=cmd_px4_airframe)
 
 

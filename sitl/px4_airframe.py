@@ -27,6 +27,7 @@ What it writes (PX4 v1.16 parameter names, autopilot-protocols.md §1.7, §3.3; 
 from __future__ import annotations
 
 import math
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -34,13 +35,13 @@ import numpy as np
 from sitl.airframe import Airframe
 
 MAV_TYPES = {3: (15, "Tricopter Y+"), 4: (2, "Quadrotor x"), 6: (13, "Hexarotor x"), 8: (14, "Octorotor x")}
-# first free number of PX4's init.d-posix range for custom SITL airframes (10016 none_iris ... 10041)
-AIRFRAME_NUMBERS = {"tricopter": 22001, "quad_x": 22002, "quad_plus": 22003, "hexa_x": 22004, "hexa_plus": 22005}
 REPO_DIR = Path(__file__).resolve().parent.parent / "px4" / "airframes"
 
 
 def airframe_number(airframe: Airframe) -> int:
-    return AIRFRAME_NUMBERS.get(airframe.name, 22099)
+    """A number in 22000-22999, a range no PX4 v1.16 airframe uses, fixed by the name (PX4 selects
+    the file by its name with PX4_SIM_MODEL; the number only has to be unique)."""
+    return 22000 + zlib.crc32(airframe.name.encode()) % 1000
 
 
 def file_name(airframe: Airframe) -> str:
