@@ -43,13 +43,25 @@ def fly_in_process(name: str, frame_rate_hz: int):
     airframe = load_airframe(resolve_airframe_path(name))
     plant = Plant(airframe)
     link = ArduPilotJsonLink(airframe, port=0, idle_timeout_s=5.0)
-    log = []
-    loop = threading.Thread(target=lambda: run_loop(plant, link, Pacer(None), on_step=log.append), daemon=True)
+    log, failure = [], []
+
+    def serve():
+        try:
+            run_loop(plant, link, Pacer(None), on_step=log.append)
+        except Exception as e:          # the plant refused a step: report it, not the fake's time-out
+            failure.append(e)
+
+    loop = threading.Thread(target=serve, daemon=True)
     loop.start()
     ap = FakeArduPilot(read_parm(parm_path(airframe).read_text()), link.address, frame_rate_hz=frame_rate_hz)
     try:
         record = ap.fly(altitude_m=ALT, hold_s=4.0, descent_m_s=1.0, hold_move_ne_m=MOVE_NE, hold_turn_deg=TURN_DEG,
                         timeout_s=40.0)
+    except TimeoutError:
+        if failure:
+            t = log[-1].time_us * 1e-6 if log else 0.0
+            raise AssertionError(f"the daemon loop stopped at t = {t:.3f} s: {failure[0]!r}") from failure[0]
+        raise
     finally:
         ap.close()
         loop.join(10.0)
