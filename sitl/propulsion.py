@@ -159,12 +159,15 @@ def battery_readout(model: PropulsionModel, battery_state: np.ndarray) -> np.nda
 
 def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_torque_nm) -> np.ndarray:
     """Throttle that holds each rotor at that speed under that shaft load, in steady state at the
-    initial battery state (for mechanical: the speeds themselves).
+    initial battery state (for mechanical: the speeds themselves; first_order: eq. 1.17 inverted).
 
-    averaged/switching: the DC-equivalent motor (see the module docstring) in steady state,
-    2 k_e i = M_S + B w + M_f, d V = 2 k_e w + R i, with the bus voltage V from eq. 39 under the
-    total current of all rotors: V^2 - E V + R_S P = 0, P the electrical power of all motors.
+    averaged/switching: the duty at which the sector-averaged motor (sector_average, which the
+    switching level matches within 0.1 %) gives 2 k_e i_T = M_S + B w + M_f, with the bus voltage
+    from eq. 39 under the total DC current of all rotors (fixed point), through the ESC's curve.
+    A throttle above 1 means that speed is out of reach.
     """
+    from scipy.optimize import brentq
+
     w = np.asarray(rotor_speed_rad_s, float)
     m_s = np.asarray(shaft_torque_nm, float)
     p = model.drive_params
@@ -172,20 +175,37 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
         return w.copy()
     if model.level == FIRST_ORDER:
         return (w - p[:, FO_OFFSET]) / p[:, FO_SLOPE]
-    k_line = 2.0 * p[:, KE]
-    r_line = 2.0 * p[:, R_PH]
-    i = (m_s + p[:, DAMPING] * w + p[:, FRICTION]) / k_line
-    power = float(np.sum((k_line * w + r_line * i) * i))
     state = initial_battery_state(model)
-    e = battery.open_circuit_voltage(state[S_SOC], model.battery_params, model.table)
+    e_oc = battery.open_circuit_voltage(state[S_SOC], model.battery_params, model.table)
     rs = model.battery_params[battery.B_RS]
-    disc = e * e - 4.0 * rs * power
-    if disc < 0.0:
-        raise ValueError(f"the battery cannot deliver {power:.0f} W (E = {e:.2f} V, R_S = {rs:.4f} ohm)")
-    v = 0.5 * (e + math.sqrt(disc))
-    duty = (k_line * w + r_line * i) / v
+    n = len(w)
+    duty = np.zeros(n)
+    v = e_oc
+    for _ in range(30):
+        total = 0.0
+        for r in range(n):
+            need = m_s[r] + p[r, DAMPING] * w[r] + p[r, FRICTION]
+            e = p[r, KE] * w[r]
+            if w[r] <= 0.0:
+                duty[r] = 0.0
+                continue
+            t_s = math.pi / (3.0 * p[r, POLE_PAIRS] * w[r])
+
+            def excess(d, r=r, e=e, t_s=t_s, need=need):
+                return 2.0 * p[r, KE] * sector_average(d, v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 200)[0] - need
+
+            low = 2.0 * e / v * (1.0 + 1e-9)
+            duty[r] = brentq(excess, low, max(3.0, 2.0 * low), xtol=1e-12)
+            i_t, sq, _ = sector_average(duty[r], v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 200)
+            total += (p[r, R_PH] * sq + 2.0 * e * i_t) / v + p[r, QUIESCENT]
+        v_new = e_oc - rs * total
+        if v_new <= 0.0:
+            raise ValueError(f"the battery cannot deliver {total:.0f} A (E = {e_oc:.2f} V, R_S = {rs:.4f} ohm)")
+        if abs(v_new - v) < 1e-9 * e_oc:
+            break
+        v = v_new
     return np.array([duty_to_throttle(duty[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])
-                     for r in range(len(duty))])
+                     for r in range(n)])
 
 
 @njit(cache=True)
@@ -485,6 +505,14 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
                         h = t_zero
                         ends = j
                         at_commutation = False
+        if ends >= 0 and h < 1e-12:
+            # the diode's current is already (numerically) zero: it turns off now, no time passes
+            s = ds[IA] + ds[IB] + ds[IC] - ds[IA + ends]
+            ds[IA + ends] = 0.0
+            for j in range(3):
+                if j != ends:
+                    ds[IA + j] -= 0.5 * s
+            continue
         a = math.exp(-h / tau)
         sq = 0.0
         if mode == NO_PATH:

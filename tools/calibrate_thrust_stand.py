@@ -252,11 +252,51 @@ def propeller_block(result: dict) -> str:
         "thrust_coefficient = " + rows(ct_rows), "power_coefficient = " + rows(cp_rows)])
 
 
+def first_order_equivalent(airframe, throttles=np.linspace(0.2, 1.0, 9), hover_throttle: float = 0.5) -> dict:
+    """Seed-2 eq. 1.17 coefficients that mimic an airframe's averaged level on its full battery:
+    C_R, w_b by least squares on the steady speeds; T_m from the 63 % time of a throttle step
+    around hover; the drive efficiency (shaft / battery power) at hover."""
+    from sitl.propeller import build_propeller, thrust_torque
+    from sitl.thrust_stand import run_thrust_stand
+
+    rows = run_thrust_stand(airframe, throttles, use_battery=True, fidelity="averaged")
+    w = np.array([r["rpm"] for r in rows]) * math.pi / 30.0
+    slope, offset = np.polyfit(throttles, w, 1)
+    hover = run_thrust_stand(airframe, [hover_throttle], use_battery=True, fidelity="averaged")[0]
+    model = propulsion.build_propulsion(airframe, "averaged")
+    prop = build_propeller(airframe)
+    ds = propulsion.initial_drive_state(model)[:1]
+    bs = propulsion.initial_battery_state(model)
+    out = np.zeros(6)
+    load = np.zeros(1)
+    dt = 1e-3
+    trace = []
+    for k in range(3000):
+        thr = hover_throttle if k < 1500 else hover_throttle + 0.1
+        wk = max(ds[0, 0], 1.0)
+        load[0] = thrust_torque(wk, 0.0, RHO, prop.scalars, prop.speed_rpm, prop.advance_ratio, prop.ct,
+                                prop.cp)[1] / wk ** 2
+        propulsion.advance_propulsion(model.level, ds, bs, np.array([thr]), load, dt, model.drive_params[:1],
+                                      model.battery_params, model.table, out)
+        trace.append(ds[0, 0])
+    w0, w1 = trace[1499], trace[-1]
+    k63 = next(k for k in range(1500, 3000) if trace[k] >= w0 + 0.632 * (w1 - w0))
+    return {"throttle_to_speed_slope_rad_s": slope, "throttle_to_speed_offset_rad_s": offset,
+            "time_constant_s": (k63 - 1499) * dt, "drive_efficiency": hover["efficiency"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("csv", nargs="?", default=str(DEFAULT_CSV))
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--first-order", metavar="AIRFRAME",
+                    help="instead: print the first_order keys that mimic AIRFRAME's averaged level")
     a = ap.parse_args(argv)
+    if a.first_order:
+        from sitl.airframe import load_airframe, resolve_airframe_path
+        for k, v in first_order_equivalent(load_airframe(resolve_airframe_path(a.first_order))).items():
+            print(f"{k} = {v:.4g}")
+        return 0
     res = calibrate(Path(a.csv))
     sens = {f"{lh * 1e6:.0f}uH": calibrate(Path(a.csv), inductance_h=lh)["params"] for lh in (6e-6, 24e-6)}
     for r_ll in (0.05, 0.10):
