@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import re
+import select
 import socket
 import time
 from dataclasses import dataclass, field
@@ -196,8 +197,10 @@ class FakeArduPilot:
             try:
                 data = self.sock.recv(65000)
             except BlockingIOError:
-                import select
                 select.select([self.sock], [], [], 0.1)
+                continue
+            except ConnectionRefusedError:      # nobody on the port yet: ArduPilot just keeps resending
+                time.sleep(0.1)
                 continue
             fields = self.parser.feed(data)
             if fields is not None:
@@ -224,7 +227,6 @@ class FakeArduPilot:
         self.f_yaw = 0.5 * yaw
 
     def reset_controller(self) -> None:
-        self.armed = False
         self.i_rate = np.zeros(3)
         self.i_accz = 0.0
         self.d_filt = np.zeros(2)
@@ -346,7 +348,6 @@ class FakeArduPilot:
                             "hold": z0 - altitude_m,
                             "land": z0 - max(-0.5, altitude_m - descent_m_s * (t - phase_t))}[phase]
                 pwm = self.outputs(fields, t, z_target, dt_loop)
-                self.armed = z_target is not None
             fields = self.exchange(pwm)
             k += 1
             self.record.time_s.append(fields["timestamp"])

@@ -20,7 +20,7 @@ from mavlink_bridge.fake_ardupilot import KEYTABLE_46, KEYTABLE_MASTER, SimJsonP
 from mavlink_bridge.link import AutopilotLink
 from sitl.airframe import load_airframe, resolve_airframe_path
 from sitl.ardupilot_params import ardupilot_outputs
-from sitl.types import ActuatorCommands, Truth
+from sitl.types import Truth
 
 
 @pytest.fixture(scope="module")
