@@ -2,7 +2,7 @@
 
 pymavlink 2.4.50 ships a common.xml without these two messages although MAVLink's common.xml
 defines them (and QGroundControl and PX4 use them). Importing this module registers them in the
-message maps of pymavlink's v20 ``common`` and ``ardupilotmega`` dialects (mavutil's default) and
+message maps of pymavlink's v20 ``common``, ``ardupilotmega`` and ``all`` (mavutil's default) dialects and
 of any other v20 dialect already imported, so parsers in this process decode them. Field order, wire layout and CRC extra are those of
 common.xml (wire: fields sorted by type size; ESC_INFO 46 bytes, CRC extra 251; ESC_STATUS 57 bytes,
 CRC extra 10); tests/test_monitor.py checks the layout byte by byte.
@@ -96,7 +96,7 @@ class MAVLink_esc_status_message(common.MAVLink_message):
             self.time_usec, *self.rpm, *self.voltage, *self.current, self.index), force_mavlink1=force_mavlink1)
 
 
-_DIALECTS = {"pymavlink.dialects.v20.common", "pymavlink.dialects.v20.ardupilotmega"} | {
+_DIALECTS = {"pymavlink.dialects.v20." + d for d in ("common", "ardupilotmega", "all")} | {
     name for name in sys.modules if name.startswith("pymavlink.dialects.v20.")}
 for _name in sorted(_DIALECTS):
     _map = getattr(importlib.import_module(_name), "mavlink_map", None)

@@ -4,7 +4,7 @@ Endpoint: a UDP socket bound to 127.0.0.1:(15600 + instance) by default. A groun
 connects to it (QGroundControl: a UDP link with server 127.0.0.1:15600; MAVProxy:
 ``--master udpout:127.0.0.1:15600``; pymavlink: ``mavutil.mavlink_connection("udpout:127.0.0.1:15600")``
 and send any message first, e.g. a HEARTBEAT). Every address that sends us a datagram receives the
-stream from then on (up to MAX_PEERS, newest kept); ``targets`` adds fixed destinations, e.g.
+stream from then on (up to MAX_PEERS, newest kept; junk does not make a peer); ``targets`` adds fixed destinations, e.g.
 127.0.0.1:14550 where QGroundControl listens by default.
 Port choice: 15600 + N, N = 0..255, clashes with none of PX4's ports (TCP 4560+N, UDP 14540-14549,
 14550, 14560+N, 14580+N, 18570+N) nor ArduPilot's (TCP 5760/5762/5763 + 10N, UDP 5501 + 10N,
@@ -222,14 +222,14 @@ class MonitorLink:
                 if due:
                     s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
 
-    def _send_stream(self, name: str, tr: Truth) -> None:
+    def _send_stream(self, name: str, tr: Truth | None) -> None:
         for msg in getattr(self, "_msg_" + name.lower())(tr):
             self._send(msg)
         if name == "HEARTBEAT":
             self._last_heartbeat_wall = time.monotonic()
 
     def _msg_heartbeat(self, tr: Truth):
-        state = mavlink.MAV_STATE_STANDBY if tr.on_ground else mavlink.MAV_STATE_ACTIVE
+        state = mavlink.MAV_STATE_STANDBY if tr is None or tr.on_ground else mavlink.MAV_STATE_ACTIVE
         yield self.mav.heartbeat_encode(self.mav_type, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, state)
 
     def _msg_sys_status(self, tr: Truth):
@@ -329,13 +329,10 @@ class MonitorLink:
                         return
                     continue
                 self._datagram(data, addr)
-            if self._truth is not None and time.monotonic() - self._last_heartbeat_wall > 1.0:
+            if time.monotonic() - self._last_heartbeat_wall > 1.0:
                 self._send_stream("HEARTBEAT", self._truth)
 
     def _datagram(self, data: bytes, addr) -> None:
-        if addr not in self.peers:
-            self.peers.append(addr)
-            del self.peers[:-MAX_PEERS]
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
         try:
@@ -350,6 +347,9 @@ class MonitorLink:
                 self.stats.malformed += 1
                 continue
             self.stats.received += 1
+            if addr not in self.peers:         # a MAVLink speaker: stream to it from now on
+                self.peers.append(addr)
+                del self.peers[:-MAX_PEERS]
             if self.tlog is not None:
                 with self._send_lock:
                     self.tlog(m.get_msgbuf(), self._sim_us())
@@ -405,11 +405,14 @@ class MonitorLink:
             return
         try:
             self.params.request(name, m.param_value)
+            refused = None
             self.stats.param_sets += 1
         except ParamError as e:
+            refused = str(e)
             self.stats.param_refused += 1
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, str(e), addr)
         self._param_value(name, self.params.index(name), None)      # new or old value, to every peer
+        if refused:
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, refused, addr)
 
     def _command(self, m, addr) -> None:
         cmd = m.command

@@ -17,6 +17,7 @@ Other helpers add their parameters with :func:`register_provider`: a provider ge
 """
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import threading
@@ -97,7 +98,7 @@ class ParamTable:
         try:
             return self._params[name]
         except KeyError:
-            close = [n for n in self._params if n.split("_")[:2] == name.split("_")[:2]][:6]
+            close = difflib.get_close_matches(str(name), list(self._params), n=4, cutoff=0.75)
             hint = f"; similar: {', '.join(close)}" if close else "; `sitl params` lists them"
             raise ParamError(f"unknown parameter {name!r}{hint}") from None
 

@@ -1,0 +1,365 @@
+"""The monitoring MAVLink system over real UDP sockets on 127.0.0.1, read by a real pymavlink client:
+telemetry against the plant's truth, message intervals, the PARAM protocol, malformed input, and
+parameter changes that change the physics of a hovering vehicle."""
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from mavlink_bridge import monitor  # noqa: E402
+from mavlink_bridge.esc_messages import ESC_INFO, ESC_STATUS  # noqa: E402
+from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
+from sitl.monitoring import Monitoring  # noqa: E402
+from sitl.plant import Plant  # noqa: E402
+from sitl.reference_controller import ReferenceController, VehicleState  # noqa: E402
+from sitl.rotations import euler_from_quaternion  # noqa: E402
+from sitl.sensors import Home, MapProjection  # noqa: E402
+from sitl.trim import find_hover  # noqa: E402
+from sitl.types import ActuatorCommands  # noqa: E402
+
+DT_US = 4000
+
+
+class Hover:
+    """A plant hovering under the reference controller, with its Monitoring, stepped by hand."""
+
+    def __init__(self, name: str, **kw):
+        self.airframe = load_airframe(resolve_airframe_path(name))
+        self.plant = Plant(self.airframe, home_altitude_m=Home().alt_m)
+        trim = find_hover(self.airframe)
+        self.plant.reset(trim.state)
+        self.plant.drive_state[:, 0] = trim.rotor_speeds_rad_s
+        self.setpoint = self.plant.truth().position_ned_m.copy()
+        self.controller = ReferenceController(self.airframe)
+        self.messages: list[str] = []
+        kw.setdefault("log_dir", None)
+        self.monitoring = Monitoring(self.plant, port=0, log=self.messages.append, **kw)
+        self.truths: dict[int, object] = {}
+        self.clients = []
+
+    def client(self):
+        port = self.monitoring.monitor.endpoint[1]
+        c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self.clients.append(c)
+        # the heartbeat registers us as a peer; wait for the link's first answer to be sure
+        self.step(1)
+        assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None
+        return c
+
+    def commands(self, truth) -> ActuatorCommands:
+        state = VehicleState(truth.position_ned_m, truth.velocity_ned_m_s, truth.quaternion_wxyz,
+                             truth.angular_velocity_frd_rad_s)
+        out = self.controller.update(state, self.setpoint, 0.0, DT_US * 1e-6)
+        c = self.controller
+        servos = c.servo_min + (out[c.servo_channels] + 1.0) / 2.0 * (c.servo_max - c.servo_min)
+        return ActuatorCommands(out[c.motor_channels], servos)
+
+    def step(self, n: int) -> None:
+        for _ in range(n):
+            self.plant.step(self.commands(self.plant.truth()), DT_US)
+            truth = self.plant.truth()
+            self.truths[truth.time_us] = truth
+            self.monitoring(truth)
+
+    def seconds(self, s: float) -> None:
+        self.step(round(s * 1e6 / DT_US))
+
+    def close(self):
+        for c in self.clients:
+            c.close()
+        self.monitoring.close()
+
+
+@pytest.fixture
+def hover(request):
+    h = Hover(request.param if hasattr(request, "param") else "tricopter")
+    yield h
+    h.close()
+
+
+def drain(c) -> list:
+    out = []
+    while (m := c.recv_match(blocking=True, timeout=0.3)) is not None:
+        out.append(m)
+    return out
+
+
+def of(msgs, kind):
+    return [m for m in msgs if m.get_type() == kind]
+
+
+def test_esc_messages_have_the_common_xml_byte_layout():
+    mav = mavlink.MAVLink(None, srcSystem=200, srcComponent=1)
+    frame = ESC_STATUS(4, 123456789, [1000, -2, 3, 4], [11.1, 11.2, 11.3, 11.4], [1.5, 2.5, 3.5, 4.5]).pack(mav)
+    assert frame[0] == 0xFD and frame[1] == 57 and int.from_bytes(frame[7:10], "little") == 291
+    payload = frame[10:10 + 57]
+    assert payload == struct.pack("<Q4i4f4fB", 123456789, 1000, -2, 3, 4, 11.1, 11.2, 11.3, 11.4, 1.5, 2.5, 3.5,
+                                  4.5, 4)
+    crc = mavutil.x25crc(frame[1:10 + 57])
+    crc.accumulate(bytes([10]))               # ESC_STATUS CRC extra
+    assert int.from_bytes(frame[-2:], "little") == crc.crc
+    frame = ESC_INFO(0, 42, 7, 6, 0, 0b1101, [0, 64, 0, 0], [1, 2, 3, 4], [2500, 32767, 32767, 32767]).pack(mav)
+    assert frame[1] == 46 and int.from_bytes(frame[7:10], "little") == 290
+    assert frame[10:56] == struct.pack("<Q4IH4H4hBBBB", 42, 1, 2, 3, 4, 7, 0, 64, 0, 0, 2500, 32767, 32767, 32767,
+                                       0, 6, 0, 0b1101)
+    crc = mavutil.x25crc(frame[1:56])
+    crc.accumulate(bytes([251]))              # ESC_INFO CRC extra
+    assert int.from_bytes(frame[-2:], "little") == crc.crc
+
+
+def test_every_streamed_message_matches_the_truth(hover):
+    c = hover.client()
+    start = max(hover.truths)
+    hover.seconds(1.0)
+    msgs = drain(c)
+    proj = MapProjection(Home().lat_deg, Home().lon_deg)
+    hb = of(msgs, "HEARTBEAT")
+    assert hb and hb[0].type == mavlink.MAV_TYPE_TRICOPTER and hb[0].autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert hb[0].get_srcSystem() == 200 and hb[0].get_srcComponent() == 1
+    assert any(h.system_status == mavlink.MAV_STATE_ACTIVE for h in hb)          # airborne
+    att = of(msgs, "ATTITUDE")
+    assert len(att) == pytest.approx(50, abs=1)                      # 50 Hz of sim time
+    for m in att:
+        tr = hover.truths[m.time_boot_ms * 1000]
+        assert [m.roll, m.pitch, m.yaw] == pytest.approx(euler_from_quaternion(tr.quaternion_wxyz), abs=1e-6)
+        assert [m.rollspeed, m.pitchspeed, m.yawspeed] == pytest.approx(tr.angular_velocity_frd_rad_s, abs=1e-6)
+    for m in of(msgs, "ATTITUDE_QUATERNION"):
+        tr = hover.truths[m.time_boot_ms * 1000]
+        assert [m.q1, m.q2, m.q3, m.q4] == pytest.approx(tr.quaternion_wxyz, abs=1e-6)
+    lp = of(msgs, "LOCAL_POSITION_NED")
+    assert len(lp) == pytest.approx(25, abs=1)
+    for m in lp:
+        tr = hover.truths[m.time_boot_ms * 1000]
+        assert [m.x, m.y, m.z] == pytest.approx(tr.position_ned_m, abs=1e-5)
+        assert [m.vx, m.vy, m.vz] == pytest.approx(tr.velocity_ned_m_s, abs=1e-5)
+    for m in of(msgs, "GLOBAL_POSITION_INT"):
+        tr = hover.truths[m.time_boot_ms * 1000]
+        lat, lon = proj.reproject(*tr.position_ned_m[:2])
+        assert m.lat == round(lat * 1e7) and m.lon == round(lon * 1e7)
+        assert m.alt == pytest.approx(tr.altitude_amsl_m * 1000, abs=1) and m.alt > 480_000
+        assert m.relative_alt == pytest.approx(-tr.position_ned_m[2] * 1000, abs=1)
+        assert [m.vx, m.vy, m.vz] == pytest.approx(tr.velocity_ned_m_s * 100, abs=1)
+        hdg = math.degrees(euler_from_quaternion(tr.quaternion_wxyz)[2]) * 100
+        assert 0 <= m.hdg < 36000 and abs((m.hdg - hdg + 18000) % 36000 - 18000) <= 1
+    # untimed messages: the truth of the ATTITUDE sent just before them in the same step
+    now = None
+    batteries = 0
+    sys_status = []
+    for m in msgs:
+        if m.get_type() == "ATTITUDE":
+            now = hover.truths[m.time_boot_ms * 1000]
+            for s in sys_status:             # SYS_STATUS goes out just before ATTITUDE in its step
+                assert s.voltage_battery == pytest.approx(now.battery_voltage_v * 1000, abs=1)
+                assert s.current_battery == pytest.approx(now.battery_current_a * 100, abs=1)
+                assert s.battery_remaining == round(now.battery_soc * 100)
+            sys_status.clear()
+        elif m.get_type() == "BATTERY_STATUS" and now is not None:
+            batteries += 1
+            assert m.voltages[0] == pytest.approx(now.battery_voltage_v * 1000, abs=1) and m.voltages[1] == 65535
+            assert m.current_battery == pytest.approx(now.battery_current_a * 100, abs=1) and m.current_battery > 0
+            assert m.current_consumed == round(now.battery_consumed_mah)
+            assert m.battery_remaining == round(now.battery_soc * 100)
+            assert m.energy_consumed >= 0 and m.type == mavlink.MAV_BATTERY_TYPE_LIPO
+        elif m.get_type() == "SYS_STATUS":
+            sys_status.append(m)
+    assert batteries >= 4
+    esc = of(msgs, "ESC_STATUS")
+    assert len(esc) == pytest.approx(10, abs=1)
+    for m in esc:
+        tr = hover.truths[m.time_usec]
+        assert m.index == 0
+        assert m.rpm[:3] == [round(w * 60 / (2 * math.pi)) for w in tr.rotor_speed_rad_s] and m.rpm[3] == 0
+        assert m.rpm[0] > 1000
+        assert m.voltage[:3] == pytest.approx([tr.battery_voltage_v] * 3, rel=1e-6)
+        assert m.current[:3] == pytest.approx(tr.motor_current_a, rel=1e-5)
+    info = of(msgs, "ESC_INFO")
+    assert info and info[0].count == 3 and info[0].info == 0b111 and info[0].failure_flags == [0, 0, 0, 0]
+    tilt = of(msgs, "NAMED_VALUE_FLOAT")
+    assert tilt and all(m.name == "SRV1_DEG" for m in tilt)
+    for m in tilt:
+        assert m.value == pytest.approx(math.degrees(hover.truths[m.time_boot_ms * 1000].servo_angle_rad[0]), abs=1e-4)
+    for m in of(msgs, "WIND_COV"):
+        assert [m.wind_x, m.wind_y, m.wind_z] == pytest.approx(hover.truths[m.time_usec].wind_ned_m_s, abs=1e-6)
+    assert min(m.time_boot_ms for m in att) * 1000 >= start
+
+
+def command(c, cmd, *params, target=200, timeout=3.0):
+    c.mav.command_long_send(target, 1, cmd, 0, *(list(params) + [0] * (7 - len(params))))
+    while (ack := c.recv_match(type="COMMAND_ACK", blocking=True, timeout=timeout)) is not None and ack.command != cmd:
+        pass
+    return ack
+
+
+def test_set_message_interval_changes_the_rates(hover):
+    c = hover.client()
+    ack = command(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 100_000)        # ATTITUDE at 10 Hz
+    assert ack.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert ack.target_system == 255
+    assert command(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, -1).result == mavlink.MAV_RESULT_ACCEPTED
+    assert command(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 147, 0).result == mavlink.MAV_RESULT_ACCEPTED
+    drain(c)
+    hover.seconds(1.0)
+    msgs = drain(c)
+    assert len(of(msgs, "ATTITUDE")) == pytest.approx(10, abs=1)
+    assert of(msgs, "LOCAL_POSITION_NED") == []
+    assert len(of(msgs, "BATTERY_STATUS")) == pytest.approx(5, abs=1)                # default restored
+    c.mav.command_long_send(200, 1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 30, 0, 0, 0, 0, 0, 0)
+    interval = c.recv_match(type="MESSAGE_INTERVAL", blocking=True, timeout=3)
+    assert interval.message_id == 30 and interval.interval_us == 100_000
+    assert command(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 999, 1000).result == mavlink.MAV_RESULT_DENIED
+    assert command(c, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_UNSUPPORTED
+    # REQUEST_MESSAGE of a stream that is off: sent once, at the next step
+    assert command(c, mavlink.MAV_CMD_REQUEST_MESSAGE, 32).result == mavlink.MAV_RESULT_ACCEPTED
+    drain(c)
+    hover.step(3)
+    assert len(of(drain(c), "LOCAL_POSITION_NED")) == 1
+    # a command for another system gets no answer
+    assert command(c, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 20_000, target=1, timeout=0.5) is None
+
+
+def test_param_protocol_lists_reads_sets_and_refuses(hover):
+    c = hover.client()
+    table = hover.monitoring.table
+    c.mav.param_request_list_send(200, 1)
+    values = []
+    while len(values) < len(table) and (m := c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)):
+        values.append(m)
+    assert [m.param_id for m in values] == table.names
+    assert [m.param_index for m in values] == list(range(len(table)))
+    assert {m.param_count for m in values} == {len(table)}
+    assert {m.param_type for m in values} == {mavlink.MAV_PARAM_TYPE_REAL32}
+    c.mav.param_request_read_send(200, 1, b"SIM_PROP2_CT", -1)
+    m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)
+    assert m.param_id == "SIM_PROP2_CT" and m.param_value == 1.0 and m.param_index == table.index("SIM_PROP2_CT")
+    c.mav.param_request_read_send(200, 1, b"", 3)
+    assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3).param_id == table.names[3]
+    # in range: accepted and applied at the next step
+    c.mav.param_set_send(200, 1, b"SIM_PROP2_CT", 0.5, mavlink.MAV_PARAM_TYPE_REAL32)
+    m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)
+    assert m.param_id == "SIM_PROP2_CT" and m.param_value == 0.5
+    hover.step(1)
+    assert hover.plant.faults.propeller_thrust_scale[1] == 0.5
+    assert any("SIM_PROP2_CT = 0.5 (MAVLink PARAM_SET)" in t for t in hover.messages)
+    # out of range: refused with the old value and a reason
+    c.mav.param_set_send(200, 1, b"SIM_PROP2_CT", 1.5, mavlink.MAV_PARAM_TYPE_REAL32)
+    m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)
+    assert m.param_id == "SIM_PROP2_CT" and m.param_value == 0.5
+    text = c.recv_match(type="STATUSTEXT", blocking=True, timeout=3)
+    assert text.severity == mavlink.MAV_SEVERITY_WARNING and "outside [0, 1]" in text.text
+    c.mav.param_set_send(200, 1, b"SIM_MOT1_FAIL", 0.5, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3).param_value == 0.0
+    assert "not a whole number" in c.recv_match(type="STATUSTEXT", blocking=True, timeout=3).text
+    c.mav.param_set_send(200, 1, b"SIM_NOPE", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert "no parameter 'SIM_NOPE'" in c.recv_match(type="STATUSTEXT", blocking=True, timeout=3).text
+    hover.step(1)
+    assert hover.plant.faults.propeller_thrust_scale[1] == 0.5 and not hover.plant.faults.motor_failed.any()
+    # for another system: ignored
+    c.mav.param_set_send(1, 1, b"SIM_PROP2_CT", 0.7, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5) is None
+    stats = hover.monitoring.monitor.stats
+    assert stats.param_sets == 1 and stats.param_refused == 3
+
+
+def test_malformed_datagrams_are_counted_and_dropped(hover):
+    c = hover.client()
+    endpoint = hover.monitoring.monitor.endpoint
+    good = mavlink.MAVLink(None, srcSystem=255, srcComponent=190).param_request_read_encode(
+        200, 1, b"SIM_WIND_SPD", -1).pack(mavlink.MAVLink(None, srcSystem=255))
+    corrupt = bytearray(good)
+    corrupt[12] ^= 0xFF
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.settimeout(3)
+    try:
+        for junk in (b"not mavlink at all", good[:-4], bytes(corrupt), b"\xfd"):
+            raw.sendto(junk, endpoint)
+        raw.sendto(good, endpoint)
+        parser = mavlink.MAVLink(None)
+        answer = None
+        while answer is None:                  # the answer goes to the asker; then the stream follows
+            for m in parser.parse_buffer(raw.recv(4096)) or []:
+                if m.get_type() == "PARAM_VALUE":
+                    answer = m
+    finally:
+        raw.close()
+    assert answer.param_id == "SIM_WIND_SPD"
+    assert hover.monitoring.monitor.stats.malformed == 4
+    hover.step(10)                             # the link still streams
+    assert c.recv_match(type="ATTITUDE", blocking=True, timeout=2) is not None
+
+
+@pytest.mark.parametrize("hover", ["quad_x"], indirect=True)
+def test_param_set_wind_pushes_the_hovering_quad_downwind(hover):
+    c = hover.client()
+    hover.seconds(1.0)
+    calm = hover.plant.truth().position_ned_m.copy()
+    c.mav.param_set_send(200, 1, b"SIM_WIND_SPD", 8.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3).param_value == 8.0
+    north, pitch = [], []
+    for _ in range(750):                       # 3 s
+        hover.step(1)
+        t = hover.plant.truth()
+        north.append(t.position_ned_m[0] - calm[0])
+        pitch.append(euler_from_quaternion(t.quaternion_wxyz)[1])
+    assert hover.plant.truth().wind_ned_m_s == pytest.approx([-8.0, 0.0, 0.0])
+    assert min(north) < -0.3                   # wind from the north pushes it south
+    assert np.degrees(np.mean(pitch[-250:])) < -3.0     # and it leans into the wind (nose down) to hold
+
+
+@pytest.mark.parametrize("hover", ["quad_x"], indirect=True)
+def test_param_set_failed_motor_makes_the_quad_lose_attitude(hover):
+    c = hover.client()
+    hover.seconds(0.5)
+    c.mav.param_set_send(200, 1, b"SIM_MOT1_FAIL", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3).param_value == 1.0
+    drain(c)
+    tilt = []
+    for _ in range(375):                       # 1.5 s
+        hover.step(1)
+        q = hover.plant.truth().quaternion_wxyz
+        tilt.append(math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2))))))
+    assert max(tilt) > 30.0
+    assert hover.plant.truth().rotor_speed_rad_s[0] < 0.05 * hover.plant.truth().rotor_speed_rad_s[1]
+    info = of(drain(c), "ESC_INFO")
+    assert info and info[-1].failure_flags[0] == 64 and info[-1].info == 0b1110
+
+
+def test_two_instances_side_by_side_have_their_own_ports_and_sysids():
+    a = load_airframe(resolve_airframe_path("quad_x"))
+    vehicles = [Monitoring(Plant(a), instance=n, log_dir=None, log=lambda s: None) for n in (0, 1)]
+    try:
+        assert [v.monitor.endpoint for v in vehicles] == [("127.0.0.1", 15600), ("127.0.0.1", 15601)]
+        for n, v in enumerate(vehicles):
+            c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{15600 + n}", source_system=255)
+            c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=3)     # idle heartbeat, wall clock
+            v.plant.step(ActuatorCommands.idle(4, 0), DT_US)
+            v(v.plant.truth())
+            assert hb.get_srcSystem() == 200 + n and hb.type == mavlink.MAV_TYPE_QUADROTOR
+            c.close()
+    finally:
+        for v in vehicles:
+            v.close()
+
+
+def test_port_and_sysid_rules():
+    assert monitor.default_port(3) == 15603 and monitor.default_sysid(3) == 203
+    taken = {14550, 14551} | set(range(14540, 14550))
+    for n in range(256):
+        taken |= {4560 + n, 14560 + n, 14580 + n, 18570 + n}                          # PX4
+        taken |= {p + 10 * n for p in (5760, 5762, 5763, 5501, 9002, 9003, 9005)}    # ArduPilot
+    assert not taken & {monitor.default_port(m) for m in range(256)}
+    with pytest.raises(ValueError, match="sysid 255"):
+        monitor.check_identity(255, 15600)
+    with pytest.raises(ValueError, match="MESSAGE=HZ"):
+        monitor.parse_rates(["ATTITUDES=5"])
+    assert monitor.parse_rates(["attitude=100", "WIND_COV=0"]) == {"ATTITUDE": 100.0, "WIND_COV": 0.0}
