@@ -136,6 +136,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--udp", action="store_true",
                    help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
     p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
+    from sitl.monitoring import add_monitoring_arguments
+    add_monitoring_arguments(p)
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -152,12 +154,21 @@ def run_command(args: argparse.Namespace) -> int:
         plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
         kw = {"home": home} if args.autopilot == "px4" else {}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+        from sitl.monitoring import attach_monitoring
+        try:
+            monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
+        except Exception:
+            link.close()
+            raise
     except (AirframeError, ValueError, OSError) as e:
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
     pace = "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time"
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
          f"{getattr(link, 'endpoint', '?')}")
+    host, port = monitoring.monitor.endpoint
+    _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
+         f"truth log: {monitoring.log_dir or 'off'}")
     stop = threading.Event()
 
     def _stop(signum, frame):
@@ -167,7 +178,7 @@ def run_command(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _stop)
     try:
-        stats = run_loop(plant, link, Pacer(speed))
+        stats = run_loop(plant, link, Pacer(speed), on_step=monitoring)
     except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
         if stop.is_set():
             return 0
@@ -176,13 +187,17 @@ def run_command(args: argparse.Namespace) -> int:
         return 1
     finally:
         link.close()
+        monitoring.close()
     _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s")
     return 0
 
 
-def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print) -> dict:
+def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print,
+             monitoring_args=None) -> dict:
     """``sitl demo``: the daemon and the fake PX4 (reference controller) over a real TCP socket on
-    127.0.0.1; take off, hover, yaw, fly a square, land. Returns the summary (truth-based errors)."""
+    127.0.0.1; take off, hover, yaw, fly a square, land. Returns the summary (truth-based errors).
+    ``monitoring_args`` (the parsed monitoring options, sitl/monitoring.py): also run the monitoring
+    link, sim parameters, scenario and truth log."""
     import numpy as np
 
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
@@ -194,12 +209,18 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     home = Home.from_env()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
     link = Px4Link(airframe, port=port, home=home, log=log)
+    monitoring = None
+    if monitoring_args is not None:
+        from sitl.monitoring import attach_monitoring
+        monitoring = attach_monitoring(plant, monitoring_args, home=home, link=link, log=log)
     mission = demo_mission() if mission is None else mission
     track: list = []
     last_print = [-1.0]
     rest = plant.truth().position_ned_m.copy()
 
     def on_step(truth):
+        if monitoring is not None:
+            monitoring(truth)
         track.append((truth.time_us, truth.position_ned_m.copy(), truth.quaternion_wxyz.copy(),
                       truth.battery_voltage_v, truth.battery_consumed_mah))
         t = truth.time_us * 1e-6
@@ -226,6 +247,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     finally:
         link.close()
         thread.join(10.0)
+        if monitoring is not None:
+            monitoring.close()
     if "error" in result:
         raise result["error"]
     times = np.array([t for t, *_ in track])
