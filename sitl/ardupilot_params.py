@@ -345,3 +345,15 @@ def read_parm(text: str) -> dict[str, float]:
         if len(tokens) >= 2:
             out[tokens[0]] = float(tokens[1])
     return out
+
+
+# Values fitted to the plant's propulsion may move a little when it is retuned without the file going
+# stale: ArduPilot learns the hover thrust in flight anyway. Everything else must match exactly.
+FITTED_TOLERANCE = {"MOT_THST_EXPO": 0.02, "MOT_THST_HOVER": 0.02, "MOT_SPIN_MIN": 0.011, "MOT_SPIN_ARM": 0.011}
+
+
+def stale_params(shipped: dict[str, float], generated: dict[str, float]) -> list[str]:
+    """Names whose shipped value differs from the generated one (or that only one side has)."""
+    return sorted(k for k in shipped.keys() | generated.keys()
+                  if k not in shipped or k not in generated
+                  or abs(shipped[k] - generated[k]) > FITTED_TOLERANCE.get(k, 1e-6 * max(1.0, abs(generated[k]))))

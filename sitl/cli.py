@@ -125,7 +125,7 @@ def add_bench(sub) -> None:
 def cmd_ardupilot_params(args) -> int:
     """Generate ArduPilot parameter files from the airframes (sitl/ardupilot_params.py)."""
     from .airframe import shipped_airframes
-    from .ardupilot_params import format_parm, generate_params, parm_path, read_parm
+    from .ardupilot_params import format_parm, generate_params, parm_path, read_parm, stale_params
     names = args.airframe or [p.stem for p in shipped_airframes()]
     status = 0
     for name in names:
@@ -138,10 +138,7 @@ def cmd_ardupilot_params(args) -> int:
             continue
         path = parm_path(a)
         if args.check:
-            old = read_parm(path.read_text()) if path.exists() else {}
-            new = read_parm(text)
-            diff = sorted(k for k in old.keys() | new.keys()
-                          if k not in old or k not in new or abs(old[k] - new[k]) > 1e-3 * max(1.0, abs(new[k])))
+            diff = stale_params(read_parm(path.read_text()) if path.exists() else {}, read_parm(text))
             if diff:
                 print(f"{path}: out of date ({', '.join(diff)}); run `sitl ardupilot-params --write`", file=sys.stderr)
                 status = 1
@@ -176,7 +173,7 @@ def add_run(sub) -> None:
 
 def cmd_demo(args) -> int:
     from .daemon import run_demo
-    summary = run_demo(args.airframe, speed=None if args.fast else args.speed)
+    summary = run_demo(args.airframe, speed=None if args.fast else args.speed, monitoring_args=args)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -196,6 +193,8 @@ def add_demo(sub) -> None:
     pace.add_argument("--speed", type=float, default=1.0, help="speed factor against the wall clock (default 1)")
     pace.add_argument("--fast", action="store_true", help="as fast as the controller answers")
     p.add_argument("--json", action="store_true")
+    from .monitoring import add_monitoring_arguments
+    add_monitoring_arguments(p)
     p.set_defaults(func=cmd_demo)
 
 
@@ -264,6 +263,47 @@ def add_thrust_stand(sub) -> None:
     p.set_defaults(func=cmd_thrust_stand)
 
 
+# --- sitl plot / sitl params (truth logs, sim parameters: sitl/plot.py, sitl/sim_params.py) ------------
+def cmd_plot(args) -> int:
+    from .plot import plot_log
+    try:
+        paths = plot_log(args.log, args.out)
+    except (OSError, ValueError) as e:
+        print(f"sitl plot: {e}", file=sys.stderr)
+        return 1
+    for path in paths:
+        print(path)
+    return 0
+
+
+def add_plot(sub) -> None:
+    p = sub.add_parser("plot", help="PNG figures of a truth log: trajectory, attitude, rotors, battery, tilt, wind")
+    p.add_argument("log", help="a log directory (logs/<run>/) or its truth.csv")
+    p.add_argument("--out", default=None, help="folder for the PNGs (default: the log directory)")
+    p.set_defaults(func=cmd_plot)
+
+
+def cmd_params(args) -> int:
+    from .plant import Plant
+    from .sim_params import build_table
+    from .wind import Wind
+    table = build_table(Plant(load_airframe(resolve_airframe_path(args.airframe))), Wind())
+    rows = table.describe()
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    for r in rows:
+        print(f"{r['name']:16s} {r['default']:8g}  [{r['min']:g}, {r['max']:g}]  {r['doc']}")
+    return 0
+
+
+def add_params(sub) -> None:
+    p = sub.add_parser("params", help="the sim parameters of an airframe (wind, faults): name, default, range")
+    _airframe_arg(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_params)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -271,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
         add(sub)
     add_ardupilot_params(sub)
     for add in (add_run, add_demo, add_px4_airframe, add_thrust_stand):
+        add(sub)
+    for add in (add_plot, add_params):
         add(sub)
     return parser
 

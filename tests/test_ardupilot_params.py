@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 from mavlink_bridge.fake_ardupilot import FakeArduPilot
-from sitl.airframe import AirframeError, load_airframe, parse_airframe, resolve_airframe_path
+from sitl.airframe import AirframeError, load_airframe, parse_airframe, resolve_airframe_path, shipped_airframes
 from sitl.ardupilot_params import (MOTOR_LAYOUTS, ardupilot_outputs, generate_params, parm_path, read_parm,
-                                   thrust_curve)
+                                   stale_params, thrust_curve)
 
 ROOT = Path(__file__).resolve().parent.parent
-FLYABLE = ["tricopter", "quad_x", "quad_plus", "hexa_plus", "quad_x_5inch"]
+# hexa_x spins the mirror way of every ArduPilot hexa X (see its [ardupilot] section)
+FLYABLE = [p.stem for p in shipped_airframes() if p.stem != "hexa_x"]
 
 
 def raw(name: str) -> dict:
@@ -148,3 +149,11 @@ def test_generated_parameters_have_no_duplicates():
     for name in FLYABLE:
         names = [p.name for p in generate_params(load_airframe(resolve_airframe_path(name)))]
         assert len(names) == len(set(names))
+
+
+def test_stale_check_is_exact_for_the_outputs_and_lenient_for_fitted_values():
+    new = {"SERVO7_FUNCTION": 39.0, "MOT_THST_HOVER": 0.30}
+    assert stale_params({"SERVO7_FUNCTION": 39.0, "MOT_THST_HOVER": 0.31}, new) == []
+    assert stale_params({"SERVO7_FUNCTION": 38.0, "MOT_THST_HOVER": 0.30}, new) == ["SERVO7_FUNCTION"]
+    assert stale_params({"SERVO7_FUNCTION": 39.0, "MOT_THST_HOVER": 0.35}, new) == ["MOT_THST_HOVER"]
+    assert stale_params({"SERVO7_FUNCTION": 39.0}, new) == ["MOT_THST_HOVER"]
