@@ -37,11 +37,12 @@ def _mark(axes, events) -> None:
     for ax in axes:
         for e in events:
             ax.axvline(e["time_s"], color="0.6", lw=0.8, ls="--")
-    if events and len(axes):
-        top = axes[0]
-        for e in events:
-            top.annotate(f"{e['name']}={e['value']:g}", (e["time_s"], 1.0), xycoords=("data", "axes fraction"),
-                         rotation=90, va="top", ha="right", fontsize=7, color="0.35")
+    labels: dict[float, list[str]] = {}
+    for e in events:                           # one label per instant
+        labels.setdefault(round(e["time_s"], 3), []).append(f"{e['name']}={e['value']:g}")
+    for t, texts in labels.items():
+        axes[0].annotate(", ".join(texts), (t, 1.0), xycoords=("data", "axes fraction"), rotation=90, va="top",
+                         ha="right", fontsize=7, color="0.35")
 
 
 def _columns(d: dict, prefix: str, suffix: str) -> list[tuple[int, np.ndarray]]:

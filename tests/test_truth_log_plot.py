@@ -1,0 +1,152 @@
+"""Truth logs (a .tlog that pymavlink and mavlogdump read, a CSV of the state, run.json) and
+`sitl plot`'s PNGs."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
+from sitl.monitoring import Monitoring  # noqa: E402
+from sitl.plant import Plant  # noqa: E402
+from sitl.truth_log import csv_columns, read_csv  # noqa: E402
+from sitl.trim import find_hover  # noqa: E402
+from sitl.types import ActuatorCommands  # noqa: E402
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def fly(tmp_path, name="tricopter", seconds=1.0, scenario=None, **kw):
+    """Hover trim for a while, with a scenario; returns (log directory, truths by time)."""
+    a = load_airframe(resolve_airframe_path(name))
+    plant = Plant(a)
+    trim = find_hover(a)
+    plant.reset(trim.state)
+    plant.drive_state[:, 0] = trim.rotor_speeds_rad_s
+    cmd = ActuatorCommands(trim.throttles.copy(), trim.servo_angles_rad.copy())
+    m = Monitoring(plant, port=0, log_dir=tmp_path / "logs", scenario=scenario, log=lambda s: None, **kw)
+    truths = {}
+    try:
+        for _ in range(round(seconds / 0.004)):
+            plant.step(cmd, 4000)
+            t = plant.truth()
+            truths[t.time_us] = t
+            m(t)
+    finally:
+        m.close()
+    return m.log_dir, truths, plant
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("flight")
+    scenario = tmp / "s.txt"
+    scenario.write_text("0.2 SIM_WIND_SPD=4 SIM_WIND_DIR=90\n0.6 SIM_SRV1_JAM=2\n")
+    return fly(tmp, scenario=scenario, params=["SIM_TURB_W20=5"])
+
+
+def test_the_tlog_reads_back_with_pymavlink(run):
+    log_dir, truths, _ = run
+    tlog = mavutil.mavlink_connection(str(log_dir / "monitor.tlog"))
+    kinds, stamps, atts = {}, [], []
+    while (m := tlog.recv_match()) is not None:
+        kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
+        stamps.append(m._timestamp)
+        if m.get_type() == "ATTITUDE":
+            atts.append(m)
+    assert {"HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+            "BATTERY_STATUS", "SYS_STATUS", "NAMED_VALUE_FLOAT", "WIND_COV", "ESC_STATUS", "ESC_INFO"} <= set(kinds)
+    assert "BAD_DATA" not in kinds
+    assert kinds["ATTITUDE"] == pytest.approx(50, abs=1)
+    assert np.all(np.diff(stamps) >= 0)
+    # the record time is the run's start plus sim time
+    t0 = atts[0]._timestamp - atts[0].time_boot_ms / 1000
+    for m in atts:
+        assert m._timestamp - t0 == pytest.approx(m.time_boot_ms / 1000, abs=1e-6)
+        tr = truths[m.time_boot_ms * 1000]
+        assert m.yawspeed == pytest.approx(tr.angular_velocity_frd_rad_s[2], abs=1e-6)
+
+
+def test_mavlogdump_reads_the_tlog(run):
+    log_dir, _, _ = run
+    tool = shutil.which("mavlogdump.py")
+    if tool is None:
+        pytest.skip("mavlogdump.py (pymavlink's script) is not on PATH")
+    out = subprocess.run([sys.executable, tool, "--types", "ATTITUDE,WIND_COV", str(log_dir / "monitor.tlog")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert sum("ATTITUDE {" in line for line in lines) == pytest.approx(50, abs=1)
+    assert sum("WIND_COV {" in line for line in lines) == pytest.approx(5, abs=1)
+
+
+def test_csv_holds_every_state_and_the_events(run):
+    log_dir, truths, plant = run
+    d = read_csv(log_dir / "truth.csv")
+    assert list(d) == csv_columns(plant.airframe, plant.fidelity)
+    assert {"rotor1_phase_a_a", "rotor3_dc_a", "servo1_deg", "battery_soc", "wind_e_m_s"} <= set(d)
+    assert len(d["time_s"]) == pytest.approx(50, abs=1)          # 50 Hz of sim time
+    for k in (0, 10, -1):
+        tr = truths[round(d["time_s"][k] * 1e6)]
+        assert [d["north_m"][k], d["east_m"][k], d["down_m"][k]] == pytest.approx(tr.position_ned_m, rel=1e-6, abs=1e-6)
+        assert d["rotor2_rpm"][k] == pytest.approx(tr.rotor_speed_rad_s[1] * 60 / (2 * math.pi), rel=1e-6)
+        assert d["battery_v"][k] == pytest.approx(tr.battery_voltage_v, rel=1e-6)
+        assert d["servo1_deg"][k] == pytest.approx(math.degrees(tr.servo_angle_rad[0]), rel=1e-5, abs=1e-6)
+    # switching fidelity: three phase currents that sum to zero (star point), and a wind that changed at 0.2 s
+    k = -1
+    assert abs(d["rotor1_phase_a_a"][k] + d["rotor1_phase_b_a"][k] + d["rotor1_phase_c_a"][k]) < 1e-6
+    assert np.ptp(d["rotor1_phase_a_a"]) > 1.0
+    assert np.all(np.abs(d["wind_e_m_s"][d["time_s"] < 0.19]) < 2.0)
+    assert np.mean(d["wind_e_m_s"][d["time_s"] > 0.3]) == pytest.approx(-4.0, abs=1.5)
+    run_info = json.loads((log_dir / "run.json").read_text())
+    assert run_info["airframe"] == plant.airframe.name and run_info["fidelity"] == "switching"
+    assert [(e["name"], e["value"]) for e in run_info["events"]] == [
+        ("SIM_TURB_W20", 5.0), ("SIM_WIND_SPD", 4.0), ("SIM_WIND_DIR", 90.0), ("SIM_SRV1_JAM", 2.0)]
+    assert run_info["events"][1]["time_s"] == pytest.approx(0.2, abs=0.005)
+
+
+def _not_blank(path):
+    import matplotlib.image as mpimg
+    assert path.read_bytes()[:8] == PNG_SIGNATURE
+    image = mpimg.imread(path)
+    assert image.shape[0] > 200 and image.shape[1] > 400
+    rgb = image[..., :3]
+    assert rgb.std() > 0.02                                     # not one colour
+    assert (rgb.reshape(-1, 3).std(axis=1) > 0.05).mean() > 0.001   # some coloured (plotted) pixels
+
+
+def test_sitl_plot_writes_png_figures(run, tmp_path):
+    log_dir, _, _ = run
+    out = subprocess.run([sys.executable, "-m", "sitl.cli", "plot", str(log_dir), "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    names = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert names == ["attitude.png", "battery.png", "rotors.png", "tilt.png", "trajectory.png", "wind.png"]
+    assert out.stdout.split() == [str(tmp_path / n) for n in
+                                  ("trajectory.png", "attitude.png", "rotors.png", "battery.png", "tilt.png",
+                                   "wind.png")]
+    for name in names:
+        _not_blank(tmp_path / name)
+
+
+def test_sitl_plot_explains_a_missing_log(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "sitl.cli", "plot", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and "no truth.csv there" in out.stderr
+
+
+def test_a_quad_without_servos_has_no_tilt_figure(tmp_path):
+    from sitl.plot import plot_log
+    log_dir, _, _ = fly(tmp_path, "quad_x", seconds=0.2, log_rate_hz=0)
+    assert len(read_csv(log_dir / "truth.csv")["time_s"]) == 50              # every step
+    names = sorted(p.name for p in plot_log(log_dir))
+    assert "tilt.png" not in names and "rotors.png" in names
