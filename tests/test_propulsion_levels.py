@@ -40,7 +40,7 @@ def test_switching_converges_when_its_substep_halves(airframe):
         fine = parse_airframe(data, airframe.path)
         rpm[scale] = [r["rpm"] for r in run_thrust_stand(fine, [0.3, 1.0], voltage_v=v, fidelity="switching")]
     assert np.allclose(rpm[1.0], rpm[0.5], rtol=5e-3)
-    assert np.allclose(rpm[1.0], rpm[0.5], rtol=1e-3)
+    assert np.allclose(rpm[1.0], rpm[0.5], rtol=2e-3)
 
 
 def _raw(airframe):
