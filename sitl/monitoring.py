@@ -19,7 +19,7 @@ from .sim_params import build_table, parse_assignment
 from .truth_log import TruthLog, make_log_dir
 from .wind import Wind
 
-DEFAULT_LOG_BASE = "logs"
+DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
 
 
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
