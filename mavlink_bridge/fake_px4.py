@@ -337,6 +337,34 @@ class FakePx4:
         return self.controller.update(st, sp, self._land_yaw, dt_s, integrate=False)
 
 
+def echo_px4(port: int, throttle: float, host: str = "127.0.0.1") -> int:
+    """The cheapest lockstep partner (for ``sitl bench``): answers every HIL_SENSOR at once with the
+    same armed controls, until the simulator closes the connection. Returns the answers sent."""
+    sock = socket.create_connection((host, port), timeout=30.0)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    mav, parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1), mavlink.MAVLink(None)
+    controls = [float(throttle)] * N_OUTPUTS
+    mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    sent = 0
+    with sock:
+        while True:
+            try:
+                data = sock.recv(65536)
+            except OSError:
+                break
+            if not data:
+                break
+            out = [mavlink.MAVLink_hil_actuator_controls_message(m.time_usec, controls, mode, 1).pack(mav)
+                   for m in parser.parse_buffer(data) or [] if m.get_type() == "HIL_SENSOR" and m.id == 0]
+            if out:
+                sent += len(out)
+                try:
+                    sock.sendall(b"".join(out))
+                except OSError:
+                    break
+    return sent
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mavlink_bridge.fake_px4",
                                 description="a fake PX4 that flies a mission against the simulator")
@@ -345,7 +373,12 @@ def main(argv=None) -> int:
     p.add_argument("--udp", action="store_true")
     p.add_argument("--mission", choices=("hover", "demo"), default="hover")
     p.add_argument("--timeout", type=float, default=300.0)
+    p.add_argument("--echo", type=float, default=None, metavar="THROTTLE",
+                   help="no mission: answer every HIL_SENSOR with this throttle on all outputs (benchmarks)")
     a = p.parse_args(argv)
+    if a.echo is not None:
+        print(f"answered {echo_px4(a.port, a.echo)} HIL_SENSOR messages")
+        return 0
     airframe = load_airframe(resolve_airframe_path(a.airframe))
     mission = hover_mission() if a.mission == "hover" else demo_mission()
     flight = FakePx4(airframe, mission, port=a.port, udp=a.udp).run(a.timeout)

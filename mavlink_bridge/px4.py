@@ -63,6 +63,8 @@ FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
 STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
+_CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
+            "specific_force_frd_m_s2", "acceleration_ned_m_s2", "wind_ned_m_s")
 
 
 def _i(value: float, lo: int, hi: int) -> int:
@@ -76,15 +78,15 @@ def pack_hil_sensor(mav: mavlink.MAVLink, time_usec: int, s: SensorSample) -> by
     mx = my = mz = 0.0
     if s.mag_frd_gauss is not None:
         fields |= FIELDS_MAG
-        mx, my, mz = (float(v) for v in s.mag_frd_gauss)
+        mx, my, mz = s.mag_frd_gauss.tolist()
     p_hpa = alt = temp = 0.0
     if s.pressure_pa is not None:
         fields |= FIELDS_BARO
         p_hpa, alt, temp = s.pressure_pa / 100.0, s.pressure_altitude_m, s.temperature_c
-    a, g = s.accel_frd_m_s2, s.gyro_frd_rad_s
+    ax, ay, az = s.accel_frd_m_s2.tolist()
+    gx, gy, gz = s.gyro_frd_rad_s.tolist()
     return mavlink.MAVLink_hil_sensor_message(
-        time_usec, float(a[0]), float(a[1]), float(a[2]), float(g[0]), float(g[1]), float(g[2]),
-        mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0).pack(mav)
+        time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0).pack(mav)
 
 
 def pack_hil_gps(mav: mavlink.MAVLink, utc_usec: int, fix) -> bytes:
@@ -103,20 +105,21 @@ def pack_hil_gps(mav: mavlink.MAVLink, utc_usec: int, fix) -> bytes:
 def pack_hil_state_quaternion(mav: mavlink.MAVLink, time_usec: int, truth: Truth, projection: MapProjection,
                               home: Home) -> bytes:
     """HIL_STATE_QUATERNION (115): ground truth; lat/lon by PX4's MapProjection, alt mm, cm/s, mm/s^2."""
-    p, v = truth.position_ned_m, truth.velocity_ned_m_s
-    lat, lon = projection.reproject(float(p[0]), float(p[1]))
-    air = v - truth.wind_ned_m_s
-    tas = float(np.linalg.norm(air))
+    n, e, d = truth.position_ned_m.tolist()
+    vn, ve, vd = truth.velocity_ned_m_s.tolist()
+    wn, we, wd = truth.wind_ned_m_s.tolist()
+    lat, lon = projection.reproject(n, e)
+    tas = math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2)       # air-relative
     ias = tas * math.sqrt(max(truth.air_density_kg_m3, 0.0) / 1.225)
-    acc = truth.acceleration_ned_m_s2 * 1000.0   # PX4 divides by 1000 into m/s^2 (§1.6)
-    w = truth.angular_velocity_frd_rad_s
+    ax, ay, az = (a * 1000.0 for a in truth.acceleration_ned_m_s2.tolist())  # PX4 divides by 1000 (§1.6)
+    p, q, r = truth.angular_velocity_frd_rad_s.tolist()
     return mavlink.MAVLink_hil_state_quaternion_message(
-        time_usec, [float(q) for q in truth.quaternion_wxyz], float(w[0]), float(w[1]), float(w[2]),
+        time_usec, truth.quaternion_wxyz.tolist(), p, q, r,
         _i(lat * 1e7, -900000000, 900000000), _i(lon * 1e7, -1800000000, 1800000000),
-        _i((home.alt_m - float(p[2])) * 1000.0, -2**31, 2**31 - 1),
-        _i(v[0] * 100.0, -32768, 32767), _i(v[1] * 100.0, -32768, 32767), _i(v[2] * 100.0, -32768, 32767),
+        _i((home.alt_m - d) * 1000.0, -2**31, 2**31 - 1),
+        _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
         _i(ias * 100.0, 0, 65535), _i(tas * 100.0, 0, 65535),
-        _i(acc[0], -32768, 32767), _i(acc[1], -32768, 32767), _i(acc[2], -32768, 32767)).pack(mav)
+        _i(ax, -32768, 32767), _i(ay, -32768, 32767), _i(az, -32768, 32767)).pack(mav)
 
 
 class ActuatorMap:
@@ -124,8 +127,8 @@ class ActuatorMap:
 
     def __init__(self, airframe: Airframe):
         px4 = airframe.section("px4")
-        self.motor_channels = np.array(px4["motor_channels"], dtype=int)
-        self.servo_channels = np.array(px4["servo_channels"], dtype=int)
+        self.motor_channels = [int(c) for c in px4["motor_channels"]]
+        self.servo_channels = [int(c) for c in px4["servo_channels"]]
         self.servo_min = np.array([s.min_rad for s in airframe.servos])
         self.servo_max = np.array([s.max_rad for s in airframe.servos])
         self.non_finite = 0
@@ -135,15 +138,16 @@ class ActuatorMap:
         return ActuatorCommands(np.zeros(len(self.motor_channels)), 0.5 * (self.servo_min + self.servo_max))
 
     def decode(self, controls, mode: int) -> ActuatorCommands:
-        c = np.array(controls, dtype=float)
-        bad = ~np.isfinite(c)
-        if bad.any():
-            self.non_finite += int(bad.sum())
-            c[bad] = 0.0
+        c = [float(v) for v in controls]
+        bad = [i for i, v in enumerate(c) if not math.isfinite(v)]
+        if bad:
+            self.non_finite += len(bad)
+            for i in bad:
+                c[i] = 0.0
         if not mode & MODE_ARMED:
             return self.idle()
-        throttle = np.clip(c[self.motor_channels], 0.0, 1.0)
-        u = np.clip(c[self.servo_channels], -1.0, 1.0)
+        throttle = np.array([min(1.0, max(0.0, c[i])) for i in self.motor_channels])
+        u = np.array([min(1.0, max(-1.0, c[i])) for i in self.servo_channels])
         return ActuatorCommands(throttle, self.servo_min + 0.5 * (u + 1.0) * (self.servo_max - self.servo_min))
 
 
@@ -163,7 +167,6 @@ class LinkStats:
     stale_control_stops: int = 0
     non_finite_controls: int = 0
     heartbeats: int = 0
-    wait_s: float = 0.0              # wall time spent waiting for PX4 in lockstep
     messages_by_type: dict = field(default_factory=dict)
 
 
@@ -182,6 +185,7 @@ class _Tcp:
         self.server.listen(1)
         self.address = self.server.getsockname()
         self.conn: socket.socket | None = None
+        self.blocked_s = 0.0             # wall time spent waiting for PX4's bytes
 
     def describe(self) -> str:
         return f"tcp://{self.address[0]}:{self.address[1]} (PX4 connects: simulator_mavlink start -c {self.address[1]})"
@@ -214,7 +218,9 @@ class _Tcp:
     def recv(self, timeout_s: float) -> bytes | None:
         """Bytes (maybe empty on timeout), or None when PX4 closed the connection."""
         if timeout_s > 0:
+            t0 = time.perf_counter()
             r, _, _ = select.select([self.conn], [], [], timeout_s)
+            self.blocked_s += time.perf_counter() - t0
             if not r:
                 return b""
         try:
@@ -246,6 +252,7 @@ class _Udp:
         self.sock.setblocking(False)
         self.peer = (host, port)
         self.conn = self.sock
+        self.blocked_s = 0.0
 
     def describe(self) -> str:
         return (f"udp://{self.peer[0]}:{self.peer[1]} (we send first; PX4: simulator_mavlink start -u "
@@ -260,7 +267,9 @@ class _Udp:
 
     def recv(self, timeout_s: float) -> bytes:
         if timeout_s > 0:
+            t0 = time.perf_counter()
             r, _, _ = select.select([self.sock], [], [], timeout_s)
+            self.blocked_s += time.perf_counter() - t0
             if not r:
                 return b""
         chunks = []
@@ -321,10 +330,6 @@ class Px4Link:
         return not self._lockstep
 
     def publish(self, truth: Truth) -> None:
-        for name in ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
-                     "specific_force_frd_m_s2"):
-            if not np.all(np.isfinite(getattr(truth, name))):
-                raise ValueError(f"plant truth {name} is not finite at t = {truth.time_us} us: {getattr(truth, name)}")
         if not self._connected:
             return
         if self._origin_us is None:
@@ -333,6 +338,11 @@ class Px4Link:
         if t <= self._sent_time_us:
             raise ValueError(f"PX4 time must increase: {t} us after {self._sent_time_us} us")
         sample = self.sensors.sample(truth)
+        # The plant refuses a non-finite step (PlantDiverged); still, PX4 must never get a NaN:
+        # one cheap test of what it integrates (specific force, rates, attitude) per step.
+        if not math.isfinite(sample.accel_frd_m_s2.sum() + sample.gyro_frd_rad_s.sum() + truth.quaternion_wxyz.sum()):
+            bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
+            raise ValueError(f"plant truth not finite at t = {truth.time_us} us: {bad or 'sensor noise'}")
         out = [pack_hil_sensor(self._mav, t, sample)]
         self.stats.sensor_messages += 1
         if sample.gps is not None:
@@ -411,7 +421,6 @@ class Px4Link:
         False when the session ended."""
         must_wait = self._lockstep and self._sent_time_us > 0
         deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
-        t0 = time.monotonic()
         while True:
             remaining = deadline - time.monotonic() if must_wait else 0.0
             data = self.transport.recv(max(remaining, 0.0) if must_wait else 0.0)
@@ -432,8 +441,6 @@ class Px4Link:
                              f"{self.lockstep_timeout_s * 1e3:.0f} ms, stepping on the previous controls "
                              f"({self.stats.lockstep_timeouts} so far)")
                 break
-        if must_wait:
-            self.stats.wait_s += time.monotonic() - t0
         if self.udp and self._lockstep and time.monotonic() - self._last_rx_wall > UDP_PEER_TIMEOUT_S:
             self._end_session(f"no message for {UDP_PEER_TIMEOUT_S:.0f} s")
             return True           # UDP keeps streaming; the reset is pending

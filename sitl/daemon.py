@@ -79,29 +79,37 @@ class LoopStats:
     steps: int = 0
     resets: int = 0
     wall_s: float = 0.0
-    plant_s: float = 0.0          # wall time inside plant.step
+    plant_s: float = 0.0          # time inside plant.step and plant.truth (run_loop's clock)
+    link_s: float = 0.0           # time inside link.next_step and link.publish
     sim_us: int = 0
 
 
-def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step=None) -> LoopStats:
-    """The daemon loop (module docstring). Returns when the link shuts down or after max_steps."""
-    stats = LoopStats()
+def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step=None,
+             stats: LoopStats | None = None, clock=time.perf_counter) -> LoopStats:
+    """The daemon loop (module docstring). Returns when the link shuts down or after max_steps.
+    ``stats`` (optional) is filled as the loop runs, so that ``on_step`` can read it. ``clock`` times
+    the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``)."""
+    stats = LoopStats() if stats is None else stats
     t_start = time.perf_counter()
     plant.reset()
     link.publish(plant.truth())
     paces_itself = bool(link.paces_itself)
     while max_steps is None or stats.steps < max_steps:
+        t0 = clock()
         req = link.next_step()
+        t1 = clock()
         if req is None:
             break
         if req.reset:
             plant.reset()
             stats.resets += 1
-        t0 = time.perf_counter()
         plant.step(req.commands, req.dt_us)
-        stats.plant_s += time.perf_counter() - t0
         truth = plant.truth()
+        t2 = clock()
         link.publish(truth)
+        t3 = clock()
+        stats.link_s += (t1 - t0) + (t3 - t2)
+        stats.plant_s += t2 - t1
         stats.steps += 1
         stats.sim_us = truth.time_us
         if on_step is not None:

@@ -153,24 +153,42 @@ class NoiseModel:
 
 
 class _GaussMarkov3:
-    """White noise plus a first-order Gauss-Markov bias, discretised exactly for the sample interval."""
+    """White noise plus a first-order Gauss-Markov bias, discretised exactly for the sample interval.
+    Normal draws come in blocks (one per sample: three for the bias, three for the white noise), which
+    keeps the per-step cost of the daemon low and the sequence fixed by the seed."""
+
+    BLOCK = 1024
 
     def __init__(self, model: NoiseModel, rng: np.random.Generator):
         self.model = model
         self.rng = rng
         self.turn_on = rng.normal(0.0, model.turn_on_bias_sigma, 3) if model.turn_on_bias_sigma > 0 else np.zeros(3)
         self.bias = np.zeros(3)
+        self._draws = np.empty((0, 6))
+        self._next = 0
+        self._dt = None
 
     def white_sigma(self, dt_s: float) -> float:
         return self.model.noise_density / math.sqrt(dt_s)
 
-    def sample(self, dt_s: float) -> np.ndarray:
+    def _coefficients(self, dt_s: float) -> None:
         m = self.model
-        if m.random_walk > 0.0:
-            phi = math.exp(-dt_s / m.bias_correlation_time_s)
-            sigma_b = math.sqrt(m.random_walk ** 2 * m.bias_correlation_time_s / 2.0 * (1.0 - phi * phi))
-            self.bias = phi * self.bias + sigma_b * self.rng.standard_normal(3)
-        return self.bias + self.turn_on + self.white_sigma(dt_s) * self.rng.standard_normal(3)
+        self._dt = dt_s
+        self._sigma_w = self.white_sigma(dt_s)
+        self._phi = math.exp(-dt_s / m.bias_correlation_time_s)
+        self._sigma_b = math.sqrt(m.random_walk ** 2 * m.bias_correlation_time_s / 2.0 * (1.0 - self._phi ** 2))
+
+    def sample(self, dt_s: float) -> np.ndarray:
+        if dt_s != self._dt:
+            self._coefficients(dt_s)
+        if self._next == len(self._draws):
+            self._draws = self.rng.standard_normal((self.BLOCK, 6))
+            self._next = 0
+        row = self._draws[self._next]
+        self._next += 1
+        if self.model.random_walk > 0.0:
+            self.bias = self._phi * self.bias + self._sigma_b * row[:3]
+        return self.bias + self.turn_on + self._sigma_w * row[3:]
 
 
 @dataclass(frozen=True)
@@ -298,11 +316,15 @@ class SensorSuite:
         dt_s = (t - self._last_time_us) * 1e-6 if self._last_time_us is not None and t > self._last_time_us \
             else self.imu_interval_us * 1e-6
         self._last_time_us = t
-        r_bn = rotation_body_to_ned(truth.quaternion_wxyz)
-        accel = np.clip(truth.specific_force_frd_m_s2 + self._accel.sample(dt_s), -ACCEL_RANGE_M_S2, ACCEL_RANGE_M_S2)
-        gyro = np.clip(truth.angular_velocity_frd_rad_s + self._gyro.sample(dt_s), -GYRO_RANGE_RAD_S, GYRO_RANGE_RAD_S)
+        accel = truth.specific_force_frd_m_s2 + self._accel.sample(dt_s)
+        gyro = truth.angular_velocity_frd_rad_s + self._gyro.sample(dt_s)
+        if np.abs(accel).max() > ACCEL_RANGE_M_S2:
+            accel = np.clip(accel, -ACCEL_RANGE_M_S2, ACCEL_RANGE_M_S2)
+        if np.abs(gyro).max() > GYRO_RANGE_RAD_S:
+            gyro = np.clip(gyro, -GYRO_RANGE_RAD_S, GYRO_RANGE_RAD_S)
         out = SensorSample(t, accel, gyro)
         if self._mag_due.take(t):
+            r_bn = rotation_body_to_ned(truth.quaternion_wxyz)
             out.mag_frd_gauss = r_bn.T @ self.field_ned_gauss + self._mag.sample(self.config.mag_interval_us * 1e-6)
         if self._baro_due.take(t):
             temperature_k, pressure_pa, _ = isa(truth.altitude_amsl_m)
