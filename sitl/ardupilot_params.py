@@ -206,9 +206,12 @@ class ThrustCurve:
     hover_throttle: float
 
 
-def static_thrust(airframe: Airframe, throttles) -> np.ndarray:
-    """Total static thrust (N) of the rotors at each throttle, in steady state, out of ground effect:
-    bisection on the rotor speed whose steady throttle (propulsion.steady_throttle) is the one asked."""
+def static_thrust(airframe: Airframe, throttles, speeds: int = 161) -> np.ndarray:
+    """Total static thrust (N) of the rotors at each throttle, in steady state, out of ground effect.
+
+    Swept over the rotor speed: the steady throttle of each speed (propulsion.steady_throttle, the
+    largest over the rotors) up to the speed full throttle holds, found by bisection; thrust at a
+    throttle is interpolated on that curve."""
     from . import propulsion
     from .plant import KernelParams, evaluate_derivatives
     from .trim import hover_state
@@ -216,23 +219,26 @@ def static_thrust(airframe: Airframe, throttles) -> np.ndarray:
     model = propulsion.build_propulsion(airframe)
     n, m = len(airframe.rotors), len(airframe.servos)
     x = hover_state(airframe, np.zeros(m), 0.0, 0.0)
-    out = []
-    for u in throttles:
-        lo, hi = 0.0, 20000.0
-        for _ in range(50):
-            mid = 0.5 * (lo + hi)
-            _, _, torques = evaluate_derivatives(params, x, np.full(n, mid), np.zeros(m))
-            try:
-                below = np.max(propulsion.steady_throttle(model, airframe, np.full(n, mid), torques)) < u
-            except ValueError:      # a speed the battery cannot drive: above full throttle
-                below = False
-            if below:
-                lo = mid
-            else:
-                hi = mid
-        _, thrusts, _ = evaluate_derivatives(params, x, np.full(n, lo), np.zeros(m))
-        out.append(float(thrusts.sum()))
-    return np.array(out)
+
+    def at(w: float) -> tuple[float, float]:
+        """(steady throttle, total thrust) with every rotor at speed w; throttle inf if unreachable."""
+        _, thrusts, torques = evaluate_derivatives(params, x, np.full(n, w), np.zeros(m))
+        try:
+            u = float(np.max(propulsion.steady_throttle(model, airframe, np.full(n, w), torques)))
+        except ValueError:      # a speed the battery cannot drive: above full throttle
+            u = math.inf
+        return u, float(thrusts.sum())
+
+    lo, hi = 0.0, 20000.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if at(mid)[0] < 1.0 else (lo, mid)
+    u, t = np.array([at(w) for w in np.linspace(0.0, lo, speeds)]).T
+    # where a range of speeds shares one throttle (an ESC that idles the rotor at zero throttle), the
+    # rotor runs at the fastest of them: keep the points below every later throttle
+    later_min = np.minimum.accumulate(np.r_[u[1:], math.inf][::-1])[::-1]
+    keep = u < later_min
+    return np.interp(np.asarray(throttles, float), u[keep], t[keep])
 
 
 def thrust_curve(airframe: Airframe, points: int = 81) -> ThrustCurve:
