@@ -321,7 +321,7 @@ def main(argv=None) -> int:
               f"{q['rpm_model']:6.0f} {q['rpm_error_pct']:+6.2f} {q['current_measured_a']:8.3f} "
               f"{q['current_model_a']:6.3f} {q['current_error_pct']:+6.2f} {q['thrust_measured_n']:9.3f} "
               f"{q['thrust_model_n']:5.3f} {q['thrust_error_pct']:+5.1f}")
-    print("\ncorrelation of the fitted parameters:", ", ".join(NAMES))
+    print("\ncorrelation of the fitted parameters:", ", ".join(res["free"]))
     for row in res["correlation"]:
         print("  " + " ".join(f"{v:+.2f}" for v in row))
     print("\nsensitivity (refit):")
