@@ -32,7 +32,9 @@ TWO_PI = 2.0 * math.pi
 @njit(cache=True)
 def trapezoid(theta_e):
     """f(theta_e) of seed 1 eq. 32, for any angle (reduced to [0, 2 pi))."""
-    t = theta_e % TWO_PI
+    t = theta_e
+    if t < 0.0 or t >= TWO_PI:
+        t = t % TWO_PI
     if t < THIRD_PI:
         return 6.0 / math.pi * t - 1.0
     if t < math.pi:
@@ -46,7 +48,7 @@ def trapezoid(theta_e):
 def back_emf_shapes(theta_e, f):
     """f_a, f_b, f_c: eq. 26-28 (b lags a by 120 deg, c leads it by 120 deg)."""
     f[0] = trapezoid(theta_e)
-    f[1] = trapezoid(theta_e - 2.0 * THIRD_PI)
+    f[1] = trapezoid(theta_e - 2.0 * THIRD_PI + TWO_PI)
     f[2] = trapezoid(theta_e + 2.0 * THIRD_PI)
 
 

@@ -482,8 +482,11 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             # the open terminal v_n + e_o moves with e_o (linear in the angle within the step):
             # stop where it would reach a rail, its diode then conducts
             v_mid = 0.5 * (v[x] + v[y] - e[x] - e[y])
-            f0 = back_emf_shapes_one(ds[THETA], o)
-            f1 = back_emf_shapes_one(ds[THETA] + w_e * h, o)
+            f0 = 0.0
+            f1 = 0.0
+            if abs(v_mid) + p[KE] * w > half:     # otherwise no back-EMF value can reach a rail
+                f0 = back_emf_shapes_one(ds[THETA], o)
+                f1 = back_emf_shapes_one(ds[THETA] + w_e * h, o)
             v_end = v_mid + p[KE] * w * f1
             if abs(v_end) > half and f1 != f0:
                 v_start = v_mid + p[KE] * w * f0
