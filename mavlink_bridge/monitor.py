@@ -10,7 +10,7 @@ Port choice: 15600 + N, N = 0..255, clashes with none of PX4's ports (TCP 4560+N
 14550, 14560+N, 14580+N, 18570+N) nor ArduPilot's (TCP 5760/5762/5763 + 10N, UDP 5501 + 10N,
 9002/9003/9005 + 10N) nor MAVProxy's 14550/14551.
 
-Identity: sysid 200 + N by default (PX4 instances are 1 + N, ArduPilot 1 or 1 + N with
+Identity: sysid 200 + N by default (modulo 55, to stay below 255; PX4 instances are 1 + N, ArduPilot 1 or 1 + N with
 --auto-sysid, ground stations 255 and MAVProxy/companions 254 down to 240), component 1
 (MAV_COMP_ID_AUTOPILOT1), HEARTBEAT type from the rotor count (tricopter, quadrotor, hexarotor,
 octorotor) with autopilot MAV_AUTOPILOT_GENERIC: QGroundControl ignores MAV_AUTOPILOT_INVALID
@@ -90,7 +90,9 @@ def default_port(instance: int) -> int:
 
 
 def default_sysid(instance: int) -> int:
-    return SYSID_BASE + instance
+    """200 + N, wrapping every 55 instances to stay below 255 (the ground stations' sysid); instances
+    that share a sysid this way still have their own ports."""
+    return SYSID_BASE + instance % (255 - SYSID_BASE)
 
 
 def check_identity(sysid: int, port: int) -> None:

@@ -87,6 +87,8 @@ class Monitoring:
             self.table.set(name, value)
             self._event(0, name, value, "command line")
         self._last_us: int | None = None
+        truth = plant.truth()                 # the first step already flies in the configured wind
+        plant.set_wind(self.wind.step(truth.time_us, 0.0, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
 
     def _event(self, time_us: int, name: str, value: float, source: str) -> None:
         self.log(f"t {time_us * 1e-6:.3f} s: {name} = {value:g} ({source})")

@@ -353,6 +353,7 @@ def test_two_instances_side_by_side_have_their_own_ports_and_sysids():
 
 def test_port_and_sysid_rules():
     assert monitor.default_port(3) == 15603 and monitor.default_sysid(3) == 203
+    assert monitor.default_sysid(54) == 254 and monitor.default_sysid(55) == 200 and monitor.default_sysid(400) == 215
     taken = {14550, 14551} | set(range(14540, 14550))
     for n in range(256):
         taken |= {4560 + n, 14560 + n, 14580 + n, 18570 + n}                          # PX4
@@ -363,3 +364,92 @@ def test_port_and_sysid_rules():
     with pytest.raises(ValueError, match="MESSAGE=HZ"):
         monitor.parse_rates(["ATTITUDES=5"])
     assert monitor.parse_rates(["attitude=100", "WIND_COV=0"]) == {"ATTITUDE": 100.0, "WIND_COV": 0.0}
+
+
+def _free_instance() -> int:
+    """An instance whose ArduPilot JSON port (9002 + 10 N) and monitoring port (15600 + N) are free."""
+    from mavlink_bridge.ardupilot_json import ardupilot_port
+    for n in range(60, 250):
+        socks = []
+        try:
+            for port in (ardupilot_port(n), monitor.default_port(n)):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return n
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free instance")
+
+
+def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_path):
+    """`python -m sitl.daemon` as a real process with the fake ArduCopter flying it: the monitoring
+    link streams the truth under sysid 200 + N on 15600 + N, a PARAM_SET in flight and a scenario
+    event change the wind, and the run leaves its truth log."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    from mavlink_bridge.ardupilot_json import ardupilot_port
+    from mavlink_bridge.fake_ardupilot import FakeArduPilot
+    from sitl.ardupilot_params import parm_path, read_parm
+    from sitl.truth_log import read_csv
+
+    root = Path(__file__).resolve().parent.parent
+    n = _free_instance()
+    scenario = tmp_path / "gust.txt"
+    scenario.write_text("4.0 SIM_WIND_DIR=90\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl.daemon", "--airframe", "quad_x", "--autopilot", "ardupilot", "--instance", str(n),
+         "--log-dir", str(tmp_path / "runs"), "--param", "SIM_WIND_SPD=1", "--scenario", str(scenario)],
+        cwd=root, env={**os.environ, "PYTHONPATH": str(root)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    try:
+        c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{monitor.default_port(n)}", source_system=255)
+        hb = None
+        for _ in range(60):                      # the daemon needs a few seconds to start
+            c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            if (hb := c.recv_match(type="HEARTBEAT", blocking=True, timeout=1)) is not None:
+                break
+        assert hb is not None and hb.get_srcSystem() == monitor.default_sysid(n)
+        params = read_parm(parm_path(load_airframe(resolve_airframe_path("quad_x"))).read_text())
+        ap = FakeArduPilot(params, ("127.0.0.1", ardupilot_port(n)), frame_rate_hz=400)
+        flight = {}
+        thread = threading.Thread(target=lambda: flight.update(
+            record=ap.fly(altitude_m=2.0, hold_s=3.0, climb_m_s=1.0, descent_m_s=1.0, timeout_s=40.0)))
+        thread.start()
+        heights, sent = [], False
+        while thread.is_alive():
+            m = c.recv_match(blocking=True, timeout=0.5)
+            if m is None:
+                continue
+            if m.get_type() == "LOCAL_POSITION_NED":
+                heights.append(-m.z)
+                if m.time_boot_ms > 3000 and not sent:
+                    c.mav.param_set_send(monitor.default_sysid(n), 1, b"SIM_WIND_SPD", 3.0, mavlink.MAV_PARAM_TYPE_REAL32)
+                    sent = True
+        thread.join()
+        ap.close()
+        assert "record" in flight and sent
+        assert max(heights) - min(heights) == pytest.approx(2.0, abs=0.4)      # watched it climb to 2 m
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert f"monitoring: MAVLink sysid {monitor.default_sysid(n)} on udp:127.0.0.1:{15600 + n}" in out
+    (log_dir,) = (tmp_path / "runs").iterdir()
+    events = json.loads((log_dir / "run.json").read_text())["events"]
+    assert [(e["name"], e["value"], e["source"]) for e in events] == [
+        ("SIM_WIND_SPD", 1.0, "command line"), ("SIM_WIND_SPD", 3.0, "MAVLink PARAM_SET"),
+        ("SIM_WIND_DIR", 90.0, f"{scenario}:1")]
+    d = read_csv(log_dir / "truth.csv")
+    t = d["time_s"]
+    assert np.allclose(d["wind_n_m_s"][t < 2.5], -1.0) and np.allclose(d["wind_e_m_s"][t < 2.5], 0.0, atol=1e-9)
+    assert np.allclose(d["wind_e_m_s"][t > 4.1], -3.0)
+    assert mavutil.mavlink_connection(str(log_dir / "monitor.tlog")).recv_match(type="ESC_STATUS") is not None
