@@ -469,8 +469,8 @@ class Px4Link:
                     self._session_heartbeats = 1
                     self._pending_reset = True
                     self.stats.sessions += 1
-                elif self.udp and self.stats.sessions == 0:
-                    self.stats.sessions = 1
+                elif self.udp:
+                    self.stats.sessions += 1
                     self.log(f"PX4 answered on {self.endpoint.split(' ')[0]}")
             elif kind == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
                 if int(m.param1) == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:

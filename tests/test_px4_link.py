@@ -264,3 +264,25 @@ def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
     assert proc.returncode == 0, out
     assert "PX4 connected" in out and "waiting for the next PX4" in out
     assert out.count("listening on") == 1
+
+
+@pytest.mark.parametrize("pause_s", [0.0, 1.5])
+def test_udp_mode_serves_a_restarted_px4(pause_s):
+    """A new HEARTBEAT (PX4 restarted at once) or 1 s of silence (PX4 gone) ends the session: plant reset.
+    PX4 time keeps increasing in the first case (the new PX4 may have seen our datagrams already) and
+    starts again in the second (autopilot-protocols.md §1.8: time since boot)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with daemon("quad_x", speed=None, udp=True, port=port, lockstep_timeout_s=0.5) as (link, truths):
+        first = FakePx4(link.airframe, hover_mission(1.5, 0.5), port=port, udp=True).run(240.0)
+        time.sleep(pause_s)
+        second = FakePx4(link.airframe, hover_mission(1.5, 0.5), port=port, udp=True).run(240.0)
+    assert first.completed and second.completed
+    assert link.stats.sessions == 2
+    times = np.array([t.time_us for t in truths])
+    assert np.sum(np.diff(times) < 0) == 1                    # the plant was reset once
+    if pause_s:
+        assert second.first_sensor_time_us < first.first_sensor_time_us + 2_000_000
+    else:
+        assert second.first_sensor_time_us > first.first_sensor_time_us + 4_000_000
