@@ -24,6 +24,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
+from .battery import B_CAPACITY_AS, B_RS, B_RT, B_SERIES, B_TAU
 from .wind import Wind
 
 NAME_RE = re.compile(r"^[A-Z][A-Z0-9_]{0,15}$")
@@ -270,9 +271,40 @@ def plant_fault_params(plant) -> list[Param]:
     return params
 
 
+# --- battery faults (sitl/battery.py's pack parameters, read by the kernel every step) -----------------
+def battery_fault_params(plant) -> list[Param]:
+    """A weak, worn or damaged pack, by scaling battery.py's B_* pack parameters in place. The SOC is
+    a state (eq. 38 divides by the capacity at every step), so a capacity scale set in flight makes
+    the rest of the charge last that much less; a dead (shorted) cell leaves n - 1 cells to make the
+    open-circuit voltage E of eq. 39."""
+    if plant.airframe.sections.get("battery") is None:
+        return []
+    bp = plant.propulsion.battery_params
+    base = bp.copy()
+    state = {"cap": 1.0, "res": 1.0, "dead": 0}
+
+    def setter(key, convert=float):
+        def apply(v):
+            state[key] = convert(v)
+            bp[B_CAPACITY_AS] = base[B_CAPACITY_AS] * state["cap"]
+            bp[B_SERIES] = base[B_SERIES] - state["dead"]
+            for k in (B_RS, B_RT, B_TAU):          # tau = R_T C_T: C_T unchanged
+                bp[k] = base[k] * state["res"]
+        return apply
+
+    cells = int(base[B_SERIES])
+    return [
+        Param("SIM_BATT_CAP", 1.0, 0.05, 1.0, "battery capacity scale (a weak or cold pack)", setter("cap")),
+        Param("SIM_BATT_RES", 1.0, 1.0, 20.0, "battery internal resistance scale (R_S and R_T; a worn pack)",
+              setter("res")),
+        Param("SIM_BATT_DEAD", 0.0, 0.0, 1.0 if cells > 1 else 0.0, f"one of the {cells} cells dead (shorted): 0/1",
+              setter("dead", int), integer=True),
+    ]
+
+
 def build_table(plant, wind: Wind, link=None) -> ParamTable:
-    """Every parameter of one vehicle: wind, plant faults, then those of registered providers."""
-    table = ParamTable(wind_params(wind) + plant_fault_params(plant))
+    """Every parameter of one vehicle: wind, plant and battery faults, then those of registered providers."""
+    table = ParamTable(wind_params(wind) + plant_fault_params(plant) + battery_fault_params(plant))
     context = SimContext(plant, wind, link)
     for provider in PROVIDERS:
         for p in provider(context):

@@ -148,16 +148,16 @@ def test_table_refuses_bad_definitions():
 def test_registered_providers_add_their_parameters(tricopter):
     seen = []
 
-    def battery_faults(ctx: SimContext):
+    def sensor_faults(ctx: SimContext):
         seen.append(ctx.plant)
-        return [Param("SIM_BATT_CAP", 1.0, 0.1, 1.0, "capacity scale", lambda v: None)]
+        return [Param("SIM_EXTRA_FAULT", 0.0, 0.0, 1.0, "a helper's fault", lambda v: None)]
 
-    register_provider(battery_faults)
+    register_provider(sensor_faults)
     try:
         table, _ = fresh(tricopter)
-        assert "SIM_BATT_CAP" in table and seen == [tricopter]
+        assert "SIM_EXTRA_FAULT" in table and seen == [tricopter]
     finally:
-        PROVIDERS.remove(battery_faults)
+        PROVIDERS.remove(sensor_faults)
 
 
 def test_command_line_assignments():
@@ -218,3 +218,35 @@ def test_unreadable_scenario_file(tricopter, tmp_path):
     table, _ = fresh(tricopter)
     with pytest.raises(ScenarioError, match="cannot read the scenario file"):
         load_scenario(tmp_path / "missing.txt", table)
+
+
+def test_battery_faults_change_capacity_sag_and_voltage():
+    from sitl.trim import find_hover
+    from sitl.types import ActuatorCommands
+
+    def hover(**faults):
+        a = load_airframe(resolve_airframe_path("quad_x"))
+        plant = Plant(a)
+        table = build_table(plant, Wind())
+        for name, value in faults.items():
+            table.set(name, value)
+        trim = find_hover(a)
+        plant.reset(trim.state)
+        open_circuit = plant.truth().battery_voltage_v          # after reset: no current, no sag
+        plant.drive_state[:, 0] = trim.rotor_speeds_rad_s
+        cmd = ActuatorCommands(trim.throttles.copy(), trim.servo_angles_rad.copy())
+        for _ in range(250):
+            plant.step(cmd, 4000)
+        t = plant.truth()
+        return open_circuit, t.battery_voltage_v, t.battery_current_a, 1.0 - t.battery_soc
+
+    e0, v0, i0, used0 = hover()
+    assert used0 > 0 and i0 > 1.0
+    e, v, i, used = hover(SIM_BATT_CAP=0.5)
+    assert used == pytest.approx(2 * used0, rel=0.02)          # the same charge is twice the fraction
+    e, v, i, used = hover(SIM_BATT_RES=4.0)
+    assert e == pytest.approx(e0) and (e - v) > 3.0 * (e0 - v0)  # four times the resistance sags more
+    cells = Plant(load_airframe(resolve_airframe_path("quad_x"))).airframe.section("battery")["cells_in_series"]
+    e, v, i, used = hover(SIM_BATT_DEAD=1)
+    assert e == pytest.approx(e0 * (cells - 1) / cells, rel=1e-9)
+    assert i > i0                                              # less voltage: more current for the same thrust
