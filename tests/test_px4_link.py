@@ -275,9 +275,10 @@ def test_udp_mode_serves_a_restarted_px4(pause_s):
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     with daemon("quad_x", speed=None, udp=True, port=port, lockstep_timeout_s=0.5) as (link, truths):
-        first = FakePx4(link.airframe, hover_mission(1.5, 0.5), port=port, udp=True).run(240.0)
+        fakes = [FakePx4(link.airframe, hover_mission(1.5, 0.5), port=port, udp=True) for _ in range(2)]
+        first = fakes[0].run(240.0)
         time.sleep(pause_s)
-        second = FakePx4(link.airframe, hover_mission(1.5, 0.5), port=port, udp=True).run(240.0)
+        second = fakes[1].run(240.0)              # built beforehand: it binds within milliseconds
     assert first.completed and second.completed
     assert link.stats.sessions == 2
     times = np.array([t.time_us for t in truths])
