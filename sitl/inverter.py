@@ -33,13 +33,13 @@ LOW_PHASE = (1, 1, 2, 2, 0, 0)
 ALL_KNOWN, NO_PATH = 3, -1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def commutation(sector):
     """(high phase, low phase) of Table 1 for sector 0..5."""
     return HIGH_PHASE[sector], LOW_PHASE[sector]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def leg_voltages(on, high, low, duty, v_dd, i, e, v, up):
     """Leg voltages v (midpoint reference) and upper-device conduction fractions up.
 
@@ -99,7 +99,7 @@ def leg_voltages(on, high, low, duty, v_dd, i, e, v, up):
     return f
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def dc_current(up, i):
     """Current drawn from the DC link: sum of upper-device conduction fraction x leg current."""
     return up[0] * i[0] + up[1] * i[1] + up[2] * i[2]

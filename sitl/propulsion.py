@@ -60,7 +60,7 @@ DRIVE_PARAM_SIZE = CURVE + CURVE_POINTS   # CURVE ...: the ESC's duty curve (esc
 W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, E_ESC, DRIVE_STATE_SIZE = range(12)
 BATTERY_STATE_SIZE = battery.STATE_SIZE
 # switching: the bus voltage is held over intervals of at most this (s)
-BUS_INTERVAL_S = 2.5e-4
+BUS_INTERVAL_S = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -208,7 +208,7 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
                      for r in range(n)])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out):
     n = drive_state.shape[0]
     for r in range(n):
@@ -220,7 +220,7 @@ def _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params,
     out[n + 3] = battery_state[S_CHARGE] / 3.6
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Seed 2 eq. 1.17 per rotor, the battery current from the shaft power (module docstring)."""
     n = drive_state.shape[0]
@@ -247,7 +247,7 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
     battery.step(battery_state, current, v, dt, battery_params)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _ramp_response(y0, a0, a1, r, tau, t, ex):
     """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
 
@@ -262,7 +262,7 @@ def _ramp_response(y0, a0, a1, r, tau, t, ex):
     return y, integral, t_integral
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     """One commutation from current i0 (see sector_average).
 
@@ -294,7 +294,7 @@ def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     return t_c, i1, torque_int, square_int
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _recovery(i1, u, r_line, tau, t_r):
     """Line current after t_r from i1 under u, its integral and the integral of its square."""
     if t_r <= 0.0:
@@ -304,7 +304,7 @@ def _recovery(i1, u, r_line, tau, t_r):
             square_integral(i1, u, r_line, a, tau, t_r))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     """Periodic steady state of the 120-degree drive over two sectors (averaged level).
 
@@ -349,7 +349,7 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _averaged_drive(on, duty, v_dd, w, p, i_start):
     """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor."""
     r_ph = p[R_PH]
@@ -375,7 +375,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start):
     return i_t, i_dc, copper, peak
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Sector-averaged motors (sector_average) over sub-steps of at most averaged_substep_s.
 
@@ -422,7 +422,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         battery.step(battery_state, total, v, h, battery_params)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
     """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
 
@@ -551,7 +551,8 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             ds[IA + j] = i1[j]
         ds[W] = w1
         # the angle advances with the speed used to place the commutation (lands on it exactly)
-        ds[THETA] = (ds[THETA] + (rest if at_commutation else w_e * h)) % (2.0 * math.pi)
+        theta = ds[THETA] + (rest if at_commutation else w_e * h)   # at most the next boundary
+        ds[THETA] = theta - 2.0 * math.pi if theta >= 2.0 * math.pi else theta
         ds[E_COPPER] += r_ph * sq
         ds[E_FRICTION] += m_fric * w_mid * h
         ds[E_SHAFT] += m_aero * w_mid * h
@@ -560,7 +561,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     return charge
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Three-phase motors; the bus voltage is held over intervals of at most BUS_INTERVAL_S.
 
@@ -593,13 +594,14 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         battery.step(battery_state, total, v_dd, span, battery_params)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
                        table, out):
     """Advance the drive chain by dt (s); see the module docstring for the array layout.
 
     command: throttle 0..1 per rotor (mechanical: rotor speed, rad/s). Raises ValueError on a
-    non-finite command or load, or a non-positive dt, before touching the state.
+    non-finite command or load, or a non-positive dt, before touching the state, and if the drive
+    state comes out non-finite.
     """
     n = drive_state.shape[0]
     if not dt > 0.0:
@@ -629,3 +631,9 @@ def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt
     if level == MECHANICAL:
         for r in range(n):
             out[r] = 0.0
+    # the kernels run with numpy's error model (no division checks in the hot path): a non-finite
+    # result is caught here, before the rigid body sees it
+    for r in range(n):
+        for c in range(IC + 1):
+            if not np.isfinite(drive_state[r, c]):
+                raise ValueError("advance_propulsion: the drive state became non-finite")
