@@ -149,7 +149,7 @@ class MonitorLink:
 
     def __init__(self, airframe, *, home: Home | None = None, params: ParamTable | None = None, port: int = 0,
                  host: str = "127.0.0.1", sysid: int = SYSID_BASE, rates: dict[str, float] | None = None,
-                 targets=(), faults=None, energy_j=None, tlog=None, log=print):
+                 targets=(), faults=None, energy_j=None, tlog=None):
         check_identity(sysid, port)
         self.airframe = airframe
         self.n_rotors = len(airframe.rotors)
@@ -160,7 +160,6 @@ class MonitorLink:
         self.faults = faults                  # plant.faults (motor_failed -> ESC_INFO), optional
         self.energy_j = energy_j              # callable: energy drawn from the battery (J), optional
         self.tlog = tlog                      # callable(frame bytes, sim time us), optional
-        self.log = log
         self.stats = MonitorStats()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self.mav_type = MAV_TYPES.get(self.n_rotors, mavlink.MAV_TYPE_GENERIC)

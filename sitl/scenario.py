@@ -89,7 +89,3 @@ class ScenarioPlayer:
             fired.append(e)
             self._next += 1
         return fired
-
-    @property
-    def finished(self) -> bool:
-        return self._next >= len(self.events)

@@ -129,10 +129,6 @@ class TruthLog:
         row += [f"{float(v):.7g}" for v in values]
         self._csv.writerow(row)
 
-    def flush(self) -> None:
-        self._tlog.flush()
-        self._csv_file.flush()
-
     def close(self) -> None:
         if self.closed:
             return

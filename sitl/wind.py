@@ -159,10 +159,10 @@ class Wind:
     def step(self, time_us: int, dt_s: float, height_m: float, vehicle_velocity_ned_m_s) -> np.ndarray:
         """The wind (NED, m/s) for the next step, at sim time time_us, height_m above ground."""
         s = self.settings
-        d = math.radians(s.direction_deg)
-        heading = d + math.pi if s.speed_m_s > 0.0 else 0.0      # where the mean wind blows to
-        along = s.speed_m_s + self.gust(time_us * 1e-6)
-        wn, we, wd = along * math.cos(heading), along * math.sin(heading), s.down_m_s
+        wn, we, wd = mean_wind_ned(s)
+        heading = math.atan2(we, wn) if s.speed_m_s > 0.0 else 0.0      # where the mean wind blows to
+        gust = self.gust(time_us * 1e-6)
+        wn, we = float(wn) + gust * math.cos(heading), float(we) + gust * math.sin(heading)
         if s.turbulence_w20_m_s > 0.0:
             vn, ve, vd = (float(c) for c in vehicle_velocity_ned_m_s)
             rn, re, rd = wn - vn, we - ve, wd - vd                  # air past the vehicle
