@@ -224,6 +224,8 @@ class MonitorLink:
                     s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
 
     def _send_stream(self, name: str, tr: Truth | None) -> None:
+        if self.tlog is None and not self.peers and not self.targets:
+            return                             # nobody to tell: skip the packing
         for msg in getattr(self, "_msg_" + name.lower())(tr):
             self._send(msg)
         if name == "HEARTBEAT":
@@ -356,7 +358,7 @@ class MonitorLink:
                     self.tlog(m.get_msgbuf(), self._sim_us())
             try:
                 self._handle(m, addr)
-            except (ValueError, UnicodeDecodeError, TypeError):
+            except Exception:                  # a message we cannot act on must not end the receiver
                 self.stats.malformed += 1
 
     def _for_us(self, m) -> bool:
