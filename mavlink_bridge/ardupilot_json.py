@@ -178,6 +178,7 @@ class LinkStats:
     """Counters of one link; ``malformed`` by reason."""
 
     packets: int = 0
+    channels: int = 0            # of the last valid packet: 16 or 32 (SERVO_32_ENABLE)
     steps: int = 0
     resends: int = 0
     resets: int = 0
@@ -297,6 +298,7 @@ class ArduPilotJsonLink:
             self._warn(reason, f"dropped a bad servo packet from {addr[0]}:{addr[1]}: {e}")
             return None
         self.stats.packets += 1
+        self.stats.channels = len(pkt.pwm_us)
         reset = False
         if self._last_frame is not None:
             if pkt.frame_count == self._last_frame:

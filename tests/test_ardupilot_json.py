@@ -294,6 +294,7 @@ def test_32_channel_packets_drive_the_same_outputs(link):
     s.sendto(encode_servo_packet(1200, 0, pwm), link.address)
     s.recv(65000)
     assert loop.commands[-1].rotor_throttle == pytest.approx([0.2, 0.4, 0.6])
+    assert link.stats.channels == 32
     s.close()
 
 
