@@ -333,18 +333,37 @@ def test_param_set_failed_motor_makes_the_quad_lose_attitude(hover):
     assert info and info[-1].failure_flags[0] == 64 and info[-1].info == 0b1110
 
 
+def _free_monitor_instances(count: int, start: int = 0) -> int:
+    """The first N from start with 15600 + N .. 15600 + N + count - 1 all free (a daemon may be running)."""
+    for n in range(start, 250):
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", monitor.default_port(n + k)))
+            return n
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free monitoring ports")
+
+
 def test_two_instances_side_by_side_have_their_own_ports_and_sysids():
     a = load_airframe(resolve_airframe_path("quad_x"))
-    vehicles = [Monitoring(Plant(a), instance=n, log_dir=None, log=lambda s: None) for n in (0, 1)]
+    first = _free_monitor_instances(2)
+    vehicles = [Monitoring(Plant(a), instance=n, log_dir=None, log=lambda s: None) for n in (first, first + 1)]
     try:
-        assert [v.monitor.endpoint for v in vehicles] == [("127.0.0.1", 15600), ("127.0.0.1", 15601)]
-        for n, v in enumerate(vehicles):
+        assert [v.monitor.endpoint for v in vehicles] == [("127.0.0.1", 15600 + first), ("127.0.0.1", 15601 + first)]
+        for n, v in zip((first, first + 1), vehicles):
             c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{15600 + n}", source_system=255)
             c.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=3)     # idle heartbeat, wall clock
             v.plant.step(ActuatorCommands.idle(4, 0), DT_US)
             v(v.plant.truth())
-            assert hb.get_srcSystem() == 200 + n and hb.type == mavlink.MAV_TYPE_QUADROTOR
+            assert hb.get_srcSystem() == monitor.default_sysid(n) and hb.type == mavlink.MAV_TYPE_QUADROTOR
             c.close()
     finally:
         for v in vehicles:
@@ -369,20 +388,15 @@ def test_port_and_sysid_rules():
 def _free_instance() -> int:
     """An instance whose ArduPilot JSON port (9002 + 10 N) and monitoring port (15600 + N) are free."""
     from mavlink_bridge.ardupilot_json import ardupilot_port
-    for n in range(60, 250):
-        socks = []
-        try:
-            for port in (ardupilot_port(n), monitor.default_port(n)):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return n
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free instance")
+    n = 60
+    while True:
+        n = _free_monitor_instances(1, n)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", ardupilot_port(n)))
+                return n
+            except OSError:
+                n += 1
 
 
 def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_path):
