@@ -8,9 +8,10 @@ the step (the rigid body takes the rotor speed linear in time within the step).
 Levels (``LEVELS``), all sharing the propeller load and the battery (battery.py):
 - ``mechanical``: ideal rotors, the command *is* the rotor speed (trim, linearisation, tests).
 - ``first_order``: seed 2 eq. 1.17, w = (C_R sigma + w_b) / (T_m s + 1), integrated exactly; the
-  battery supplies P = (M_S w + J w dw/dt) / eta (shaft power plus the power that spins the rotor
-  up, over a constant drive efficiency eta, never negative), solved with eq. 39 for the current.
-  The speed does not depend on the bus voltage: no sag at this level.
+  battery supplies P = M_S w / eta (the shaft power over a constant drive efficiency eta), solved
+  with eq. 39 for the current. The power that spins the rotor up is left out: eq. 1.17 imposes speed
+  steps no real drive could power (a 0-to-1 throttle step of a 10-inch rotor with T_m = 20 ms asks
+  several kW). The speed does not depend on the bus voltage: no sag at this level.
 - ``averaged``: the motor as its DC equivalent over a commutation interval. With 120-degree
   commutation two phases carry the current i in series and their back-EMFs are on the flat tops of
   eq. 32, so the line sees R, L and 2 k_e w, and d V_dd on average (complementary PWM):
@@ -233,8 +234,7 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
         w1 = target + (w0 - target) * math.exp(-dt / p[r, FO_TAU])
         w_mid = 0.5 * (w0 + w1)
         shaft = load_coef[r] * w_mid * w_mid * w_mid
-        spin_up = p[r, INERTIA] * w_mid * (w1 - w0) / dt
-        power[r] = max(shaft + spin_up, 0.0) / p[r, FO_EFF]
+        power[r] = shaft / p[r, FO_EFF]
         total += power[r]
         drive_state[r, W] = w1
         drive_state[r, E_SHAFT] += shaft * dt
