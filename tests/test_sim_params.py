@@ -250,3 +250,34 @@ def test_battery_faults_change_capacity_sag_and_voltage():
     e, v, i, used = hover(SIM_BATT_DEAD=1)
     assert e == pytest.approx(e0 * (cells - 1) / cells, rel=1e-9)
     assert i > i0                                              # less voltage: more current for the same thrust
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--param", "SIM_WIND_SPD=99"], "SIM_WIND_SPD: 99 outside [0, 50]"),
+    (["--param", "SIM_WIND_SPD"], "expected NAME=VALUE"),
+    (["--scenario", "BAD"], "BAD:2: SIM_MOT5_FAIL: unknown parameter 'SIM_MOT5_FAIL'"),
+])
+def test_sitl_run_refuses_bad_parameters_and_scenarios_before_flying(tmp_path, extra, message):
+    import subprocess
+    import sys
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 SIM_MOT1_FAIL=1\n2 SIM_MOT5_FAIL=1\n")
+    args = [str(bad) if a == "BAD" else a for a in extra]
+    out = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
+                          "--instance", "77", "--log-dir", str(tmp_path / "runs"), *args],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert message.replace("BAD", str(bad)) in out.stderr
+    assert not (tmp_path / "runs").exists()                  # nothing written
+
+
+def test_sitl_params_lists_the_table_as_json():
+    import json
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "sitl.cli", "params", "--airframe", "hexa_x", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    rows = json.loads(out.stdout)
+    names = [r["name"] for r in rows]
+    assert "SIM_MOT6_FAIL" in names and "SIM_SRV1_JAM" not in names and "SIM_BATT_DEAD" in names
+    assert all(r["min"] <= r["default"] <= r["max"] for r in rows)
