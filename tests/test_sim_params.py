@@ -255,7 +255,7 @@ def test_battery_faults_change_capacity_sag_and_voltage():
 @pytest.mark.parametrize("extra, message", [
     (["--param", "SIM_WIND_SPD=99"], "SIM_WIND_SPD: 99 outside [0, 50]"),
     (["--param", "SIM_WIND_SPD"], "expected NAME=VALUE"),
-    (["--scenario", "BAD"], "BAD:2: SIM_MOT5_FAIL: unknown parameter 'SIM_MOT5_FAIL'"),
+    (["--scenario", "BAD"], "BAD:2: unknown parameter 'SIM_MOT5_FAIL'; similar: SIM_MOT4_FAIL"),
 ])
 def test_sitl_run_refuses_bad_parameters_and_scenarios_before_flying(tmp_path, extra, message):
     import subprocess
