@@ -467,3 +467,21 @@ def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_p
     assert np.allclose(d["wind_n_m_s"][t < 2.5], -1.0) and np.allclose(d["wind_e_m_s"][t < 2.5], 0.0, atol=1e-9)
     assert np.allclose(d["wind_e_m_s"][t > 4.1], -3.0)
     assert mavutil.mavlink_connection(str(log_dir / "monitor.tlog")).recv_match(type="ESC_STATUS") is not None
+
+
+def test_monitor_out_streams_to_a_fixed_address_without_being_asked():
+    """--monitor-out 127.0.0.1:P: a ground station listening there (QGC on 14550) gets the stream."""
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(3)
+    h = Hover("quad_x", targets=[listener.getsockname()])
+    try:
+        h.step(5)
+        parser = mavlink.MAVLink(None)
+        kinds = set()
+        while "ATTITUDE" not in kinds:
+            kinds |= {m.get_type() for m in parser.parse_buffer(listener.recv(4096)) or []}
+        assert "HEARTBEAT" in kinds
+    finally:
+        h.close()
+        listener.close()
