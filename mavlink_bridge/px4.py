@@ -36,6 +36,7 @@ import math
 import os
 import select
 import socket
+import struct
 import time
 from dataclasses import dataclass, field
 
@@ -63,6 +64,7 @@ FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
 STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
+SEND_TIMEOUT_S = 5.0
 _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
             "specific_force_frd_m_s2", "acceleration_ned_m_s2", "wind_ned_m_s")
 
@@ -72,7 +74,34 @@ def _i(value: float, lo: int, hi: int) -> int:
     return int(min(hi, max(lo, round(value))))
 
 
-def pack_hil_sensor(mav: mavlink.MAVLink, time_usec: int, s: SensorSample) -> bytes:
+class Encoder:
+    """MAVLink 2 framing of the messages sent every step, with ``struct`` layouts of common.xml
+    (fields by size, extensions last, trailing zero bytes dropped) and the CRC with crc_extra:
+    byte for byte what pymavlink packs (the tests compare), at a fraction of its cost."""
+
+    HEADER = struct.Struct("<BBBBBBBHB")
+
+    def __init__(self, sysid: int = SIM_SYSID, compid: int = SIM_COMPID):
+        self.sysid, self.compid = sysid, compid
+        self.seq = 0
+
+    def frame(self, msg_class, payload: bytes) -> bytes:
+        payload = payload.rstrip(b"\0") or b"\0"
+        msgid = msg_class.id
+        body = self.HEADER.pack(0xFD, len(payload), 0, 0, self.seq, self.sysid, self.compid,
+                                msgid & 0xFFFF, msgid >> 16) + payload
+        self.seq = (self.seq + 1) & 0xFF
+        crc = mavlink.x25crc(body[1:] + bytes((msg_class.crc_extra,))).crc
+        return body + crc.to_bytes(2, "little")
+
+
+_HIL_SENSOR = struct.Struct("<Q13fIB")
+_HIL_GPS = struct.Struct("<QiiiHHHhhhHBBBH")
+_HIL_STATE_QUATERNION = struct.Struct("<Q7fiii3h2H3h")
+_HIL_ACTUATOR_CONTROLS = struct.Struct("<QQ16fB")        # time_usec, flags, controls, mode
+
+
+def pack_hil_sensor(enc: Encoder, time_usec: int, s: SensorSample) -> bytes:
     """HIL_SENSOR (107) in PX4's units: m/s^2, rad/s, gauss, hPa, degC; fields_updated by group."""
     fields = FIELDS_ACCEL | FIELDS_GYRO
     mx = my = mz = 0.0
@@ -85,24 +114,24 @@ def pack_hil_sensor(mav: mavlink.MAVLink, time_usec: int, s: SensorSample) -> by
         p_hpa, alt, temp = s.pressure_pa / 100.0, s.pressure_altitude_m, s.temperature_c
     ax, ay, az = s.accel_frd_m_s2.tolist()
     gx, gy, gz = s.gyro_frd_rad_s.tolist()
-    return mavlink.MAVLink_hil_sensor_message(
-        time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0).pack(mav)
+    return enc.frame(mavlink.MAVLink_hil_sensor_message, _HIL_SENSOR.pack(
+        time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0))
 
 
-def pack_hil_gps(mav: mavlink.MAVLink, utc_usec: int, fix) -> bytes:
+def pack_hil_gps(enc: Encoder, utc_usec: int, fix) -> bytes:
     """HIL_GPS (113): degE7, mm, eph/epv in cm (as PX4 reads them, §1.5), cm/s NED, cog in cdeg."""
     vn, ve, vd = (float(v) for v in fix.velocity_ned_m_s)
     ground = math.hypot(vn, ve)
     cog = _i((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
-    return mavlink.MAVLink_hil_gps_message(
-        utc_usec, fix.fix_type, _i(fix.lat_deg * 1e7, -900000000, 900000000),
+    return enc.frame(mavlink.MAVLink_hil_gps_message, _HIL_GPS.pack(
+        utc_usec, _i(fix.lat_deg * 1e7, -900000000, 900000000),
         _i(fix.lon_deg * 1e7, -1800000000, 1800000000), _i(fix.alt_m * 1000.0, -2**31, 2**31 - 1),
         _i(fix.eph_m * 100.0, 0, 65534), _i(fix.epv_m * 100.0, 0, 65534), _i(ground * 100.0, 0, 65534),
         _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
-        cog, fix.satellites, 0, 0).pack(mav)
+        cog, fix.fix_type, fix.satellites, 0, 0))
 
 
-def pack_hil_state_quaternion(mav: mavlink.MAVLink, time_usec: int, truth: Truth, projection: MapProjection,
+def pack_hil_state_quaternion(enc: Encoder, time_usec: int, truth: Truth, projection: MapProjection,
                               home: Home) -> bytes:
     """HIL_STATE_QUATERNION (115): ground truth; lat/lon by PX4's MapProjection, alt mm, cm/s, mm/s^2."""
     n, e, d = truth.position_ned_m.tolist()
@@ -113,13 +142,14 @@ def pack_hil_state_quaternion(mav: mavlink.MAVLink, time_usec: int, truth: Truth
     ias = tas * math.sqrt(max(truth.air_density_kg_m3, 0.0) / 1.225)
     ax, ay, az = (a * 1000.0 for a in truth.acceleration_ned_m_s2.tolist())  # PX4 divides by 1000 (§1.6)
     p, q, r = truth.angular_velocity_frd_rad_s.tolist()
-    return mavlink.MAVLink_hil_state_quaternion_message(
-        time_usec, truth.quaternion_wxyz.tolist(), p, q, r,
+    qw, qx, qy, qz = truth.quaternion_wxyz.tolist()
+    return enc.frame(mavlink.MAVLink_hil_state_quaternion_message, _HIL_STATE_QUATERNION.pack(
+        time_usec, qw, qx, qy, qz, p, q, r,
         _i(lat * 1e7, -900000000, 900000000), _i(lon * 1e7, -1800000000, 1800000000),
         _i((home.alt_m - d) * 1000.0, -2**31, 2**31 - 1),
         _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
         _i(ias * 100.0, 0, 65535), _i(tas * 100.0, 0, 65535),
-        _i(ax, -32768, 32767), _i(ay, -32768, 32767), _i(az, -32768, 32767)).pack(mav)
+        _i(ax, -32768, 32767), _i(ay, -32768, 32767), _i(az, -32768, 32767)))
 
 
 class ActuatorMap:
@@ -207,13 +237,15 @@ class _Tcp:
             return False
 
     def _send_nonblocking(self, data: bytes) -> None:
+        """All of data, or OSError when PX4 has not read anything for SEND_TIMEOUT_S."""
         view = memoryview(data)
         while view:
             try:
                 n = self.conn.send(view)
                 view = view[n:]
             except BlockingIOError:
-                select.select([], [self.conn], [], 1.0)
+                if not select.select([], [self.conn], [], SEND_TIMEOUT_S)[1]:
+                    raise OSError(f"PX4 read nothing for {SEND_TIMEOUT_S:.0f} s") from None
 
     def recv(self, timeout_s: float) -> bytes | None:
         """Bytes (maybe empty on timeout), or None when PX4 closed the connection."""
@@ -316,7 +348,7 @@ class Px4Link:
         port = base + instance if port is None else port
         self.transport = _Udp(host, port) if udp else _Tcp(host, port)
         self.endpoint = self.transport.describe()
-        self._mav = mavlink.MAVLink(None, srcSystem=SIM_SYSID, srcComponent=SIM_COMPID)
+        self._enc = Encoder()
         self._closed = False
         self._connected = udp            # UDP: we talk first, from the start
         self._new_session()
@@ -343,13 +375,13 @@ class Px4Link:
         if not math.isfinite(sample.accel_frd_m_s2.sum() + sample.gyro_frd_rad_s.sum() + truth.quaternion_wxyz.sum()):
             bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
             raise ValueError(f"plant truth not finite at t = {truth.time_us} us: {bad or 'sensor noise'}")
-        out = [pack_hil_sensor(self._mav, t, sample)]
+        out = [pack_hil_sensor(self._enc, t, sample)]
         self.stats.sensor_messages += 1
         if sample.gps is not None:
-            out.append(pack_hil_gps(self._mav, self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
+            out.append(pack_hil_gps(self._enc, self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
             self.stats.gps_messages += 1
         if self._state_interval_us > 0 and t >= self._next_state_us:
-            out.append(pack_hil_state_quaternion(self._mav, t, truth, self.sensors.projection, self.home))
+            out.append(pack_hil_state_quaternion(self._enc, t, truth, self.sensors.projection, self.home))
             self.stats.state_messages += 1
             self._next_state_us = max(self._next_state_us + self._state_interval_us, t - self._state_interval_us + 1)
         self._sent_time_us = t
@@ -446,7 +478,32 @@ class Px4Link:
             return True           # UDP keeps streaming; the reset is pending
         return True
 
+    def _fast_actuators(self, data: bytes) -> int:
+        """Decode the whole, valid, unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames at the start of
+        data (after start-up PX4 sends nothing else); return how many bytes they took. Anything else
+        (other messages, a partial or corrupt frame) is left to pymavlink's parser."""
+        pos, n = 0, len(data)
+        cls = mavlink.MAVLink_hil_actuator_controls_message
+        while n - pos >= 12 and data[pos] == 0xFD and data[pos + 2] == 0:
+            length = data[pos + 1]
+            end = pos + 12 + length
+            if end > n or (data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16) != cls.id:
+                break
+            crc = mavlink.x25crc(data[pos + 1:end - 2] + bytes((cls.crc_extra,))).crc
+            if crc != (data[end - 2] | data[end - 1] << 8) or length > _HIL_ACTUATOR_CONTROLS.size:
+                break
+            f = _HIL_ACTUATOR_CONTROLS.unpack(data[pos + 10:end - 2].ljust(_HIL_ACTUATOR_CONTROLS.size, b"\0"))
+            self.stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = \
+                self.stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) + 1
+            self._handle_actuators(f[0], f[2:18], f[18], f[1])
+            pos = end
+        return pos
+
     def _handle_bytes(self, data: bytes) -> None:
+        if self._parser.buf_len() == 0:           # no partial frame pending in pymavlink
+            data = data[self._fast_actuators(data):]
+            if not data:
+                return
         try:
             msgs = self._parser.parse_buffer(data) or []
         except mavlink.MAVError:
@@ -457,7 +514,7 @@ class Px4Link:
             if kind == "BAD_DATA":
                 self.stats.malformed_frames += 1
             elif kind == "HIL_ACTUATOR_CONTROLS":
-                self._handle_actuators(m)
+                self._handle_actuators(m.time_usec, m.controls, m.mode, m.flags)
             elif kind == "HEARTBEAT":
                 self.stats.heartbeats += 1
                 self._session_heartbeats += 1
@@ -482,21 +539,21 @@ class Px4Link:
                 self.stats.other_messages += 1
             self.stats.messages_by_type[kind] = self.stats.messages_by_type.get(kind, 0) + 1
 
-    def _handle_actuators(self, m) -> None:
+    def _handle_actuators(self, time_usec: int, controls, mode: int, flags: int) -> None:
         self.stats.actuator_messages += 1
-        if m.time_usec < self._answered_time_us:
+        if time_usec < self._answered_time_us:
             self.stats.stale_actuator_messages += 1
             return
         before = self.actuators.non_finite
-        self._controls = self.actuators.decode(m.controls, m.mode)
+        self._controls = self.actuators.decode(controls, mode)
         self.stats.non_finite_controls += self.actuators.non_finite - before
-        self._armed = bool(m.mode & MODE_ARMED)
-        self._answered_time_us = m.time_usec
+        self._armed = bool(mode & MODE_ARMED)
+        self._answered_time_us = time_usec
         self._controls_time_us = self._sent_time_us
         if not self._lockstep:
             self._lockstep = True
-            lock = "lockstep" if m.flags & FLAG_LOCKSTEP else "no lockstep flag (non-lockstep PX4 build)"
-            self.log(f"PX4 sent its first HIL_ACTUATOR_CONTROLS at t = {m.time_usec} us ({lock})")
+            lock = "lockstep" if flags & FLAG_LOCKSTEP else "no lockstep flag (non-lockstep PX4 build)"
+            self.log(f"PX4 sent its first HIL_ACTUATOR_CONTROLS at t = {time_usec} us ({lock})")
 
     def _current_commands(self) -> ActuatorCommands:
         if self._controls_time_us >= 0 and self._sent_time_us - self._controls_time_us > STALE_CONTROLS_US:

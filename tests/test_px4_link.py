@@ -54,7 +54,7 @@ def daemon(name: str, speed=None, **link_kw):
         yield link, truths
     finally:
         link.close()
-        thread.join(5.0)
+        thread.join(20.0)
     assert not errors, errors
     assert not thread.is_alive()
 

@@ -14,7 +14,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from mavlink_bridge.px4 import ActuatorMap, pack_hil_gps, pack_hil_sensor, pack_hil_state_quaternion  # noqa: E402
+from mavlink_bridge.px4 import (ActuatorMap, Encoder, Px4Link, pack_hil_gps, pack_hil_sensor,  # noqa: E402
+                                pack_hil_state_quaternion)
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
 from sitl.sensors import GpsFix, Home, MapProjection, SensorSample  # noqa: E402
 from sitl.types import Truth  # noqa: E402
@@ -39,7 +40,11 @@ def padded(payload: bytes, size: int) -> bytes:
 
 
 def mav():
-    return mavlink.MAVLink(None, srcSystem=1, srcComponent=200)
+    return Encoder()
+
+
+def pymavlink_bytes(msg) -> bytes:
+    return msg.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=200))
 
 
 def sample(mag=True, baro=True) -> SensorSample:
@@ -68,6 +73,9 @@ def test_hil_sensor_layout_units_and_bitmask(mag, baro, bits):
     assert f[15] == 0                                                        # id 0: drives PX4's clock
     # a group counts only with all its bits (PX4 SensorSource): BARO = 6656, never bit 31 RESET
     assert (f[14] & 6656 == 6656) == baro and (f[14] & 448 == 448) == mag and not f[14] & (1 << 31)
+    # byte for byte what pymavlink packs
+    assert pack_hil_sensor(mav(), 987654321, sample(mag, baro)) == pymavlink_bytes(
+        mavlink.MAVLink_hil_sensor_message(*f[:16]))
 
 
 def test_hil_gps_units():
@@ -84,6 +92,8 @@ def test_hil_gps_units():
     assert (vn, ve, vd) == (300, -400, 50) and vel == 500   # cm/s NED, ground speed
     assert cog == round((math.degrees(math.atan2(-4, 3)) % 360) * 100)    # cdeg
     assert fix_type == 3 and sats == 12 and gps_id == 0 and yaw == 0
+    assert pack_hil_gps(mav(), 1_765_000_000_000_000, fix) == pymavlink_bytes(mavlink.MAVLink_hil_gps_message(
+        utc, fix_type, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, sats, gps_id, yaw))
 
 
 def test_hil_state_quaternion_units():
@@ -110,6 +120,41 @@ def test_hil_state_quaternion_units():
     assert f[15] == round(math.sqrt(0.0 + 4 + 0.25) * 100)           # true airspeed cm/s (air = v - wind)
     assert f[14] == f[15]                                            # at sea-level density
     assert f[16:19] == (500, -250, 1000)                              # mm/s^2, what PX4 decodes
+    assert pack_hil_state_quaternion(mav(), 777000, truth, proj, home) == pymavlink_bytes(
+        mavlink.MAVLink_hil_state_quaternion_message(f[0], list(f[1:5]), *f[5:]))
+
+
+def test_encoder_numbers_its_frames():
+    enc = Encoder()
+    seqs = [pack_hil_sensor(enc, t, sample())[4] for t in range(300)]
+    assert seqs[:3] == [0, 1, 2] and seqs[256] == 0
+
+
+def test_actuator_stream_split_anywhere_and_mixed_with_other_messages_is_decoded_exactly():
+    """The link's fast path for HIL_ACTUATOR_CONTROLS and pymavlink's parser share one stream."""
+    link = Px4Link(load_airframe(resolve_airframe_path("quad_x")), port=0, log=lambda s: None)
+    try:
+        px4 = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        stream = mavlink.MAVLink_heartbeat_message(0, 12, 0, 0, 0, 3).pack(px4)
+        for k in range(40):
+            stream += mavlink.MAVLink_hil_actuator_controls_message(
+                4000 * (k + 1), [0.01 * k] * 4 + [0.0] * 12, 129, 1).pack(px4)
+        stream += mavlink.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(px4)
+        stream += mavlink.MAVLink_hil_actuator_controls_message(999999, [0.5] * 16, 129, 1).pack(px4)
+        rng = np.random.default_rng(3)
+        cuts = np.sort(rng.choice(len(stream), 60, replace=False))
+        for chunk in np.split(np.frombuffer(stream, np.uint8), cuts):
+            link._handle_bytes(chunk.tobytes())
+        assert link.stats.actuator_messages == 41 and link.stats.malformed_frames == 0
+        assert link.stats.heartbeats == 1 and link._answered_time_us == 999999
+        assert link._controls.rotor_throttle == pytest.approx([0.5] * 4)
+        # a whole frame takes the fast path (the rest of the stream went through pymavlink)
+        one = mavlink.MAVLink_hil_actuator_controls_message(10 ** 7, [0.25] * 16, 129, 1).pack(px4)
+        assert link._fast_actuators(one) == len(one)
+        assert link._controls.rotor_throttle == pytest.approx([0.25] * 4) and link._answered_time_us == 10 ** 7
+        assert link._fast_actuators(one[:-1]) == 0 and link._fast_actuators(one[:-2] + b"\0\0") == 0
+    finally:
+        link.close()
 
 
 def test_actuator_map_motors_servos_disarmed_and_non_finite():
