@@ -311,8 +311,9 @@ class ArduPilotJsonLink:
             if pkt.frame_count < self._last_frame:
                 reset = True
                 self.stats.resets += 1
-                self._say(f"ArduPilot restarted (frame_count {pkt.frame_count} after {self._last_frame}, from "
-                          f"{addr[0]}:{addr[1]}): resetting the plant to rest on the ground")
+                # rate-limited: two ArduPilots sharing one port would otherwise log on every packet
+                self._warn("restart", f"ArduPilot restarted (frame_count {pkt.frame_count} after {self._last_frame}, "
+                                      f"from {addr[0]}:{addr[1]}): resetting the plant to rest on the ground")
                 self.decoder.reset()
                 commands = self.decoder.decode(pkt.pwm_us)
                 self._steps_at_rate = 0
