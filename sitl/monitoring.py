@@ -108,6 +108,7 @@ class Monitoring:
         if self._last_us is None or t <= self._last_us:      # first step, or the plant was reset
             if self._last_us is not None:
                 self.wind.reset()
+                self._event(t, "PLANT_RESET", 1.0, "the autopilot restarted; sim time starts again")
             dt_s = 0.0
         else:
             dt_s = (t - self._last_us) * 1e-6

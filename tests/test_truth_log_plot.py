@@ -150,3 +150,20 @@ def test_a_quad_without_servos_has_no_tilt_figure(tmp_path):
     assert len(read_csv(log_dir / "truth.csv")["time_s"]) == 50              # every step
     names = sorted(p.name for p in plot_log(log_dir))
     assert "tilt.png" not in names and "rotors.png" in names
+
+
+def test_a_plant_reset_is_recorded(tmp_path):
+    a = load_airframe(resolve_airframe_path("quad_x"))
+    plant = Plant(a)
+    m = Monitoring(plant, port=0, log_dir=tmp_path, log=lambda s: None)
+    idle = ActuatorCommands.idle(4, 0)
+    for _ in range(10):
+        plant.step(idle, 4000)
+        m(plant.truth())
+    plant.reset()                               # what run_loop does when the autopilot restarts
+    plant.step(idle, 4000)
+    m(plant.truth())
+    m.close()
+    events = json.loads((m.log_dir / "run.json").read_text())["events"]
+    assert events == [{"time_s": 0.004, "name": "PLANT_RESET", "value": 1.0,
+                       "source": "the autopilot restarted; sim time starts again"}]
