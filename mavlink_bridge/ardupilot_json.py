@@ -245,7 +245,6 @@ class ArduPilotJsonLink:
         self._steps_at_rate = 0                  # steps since the last rate change / reset, for exact dt
         self._reply_pending = False
 
-
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:
         """Reply to the frame just stepped. The state at t = 0 (before any packet) has no receiver
