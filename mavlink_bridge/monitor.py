@@ -181,7 +181,8 @@ class MonitorLink:
             self.sock.bind((host, port))
         except OSError as e:
             self.sock.close()
-            raise OSError(e.errno, f"monitor: cannot bind UDP {host}:{port}: {e.strerror}") from None
+            raise OSError(e.errno, f"monitor: cannot bind UDP {host}:{port}: {e.strerror} (another daemon there? "
+                                   "give it --instance N, or --monitor-port 0 for any free port)") from None
         self.endpoint = self.sock.getsockname()
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._receive_loop, name=f"monitor-{sysid}", daemon=True)
