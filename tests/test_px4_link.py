@@ -138,7 +138,9 @@ def test_flight_kept_lockstep_and_px4_accepted_every_sensor(flown):
     # one actuator message per HIL_SENSOR once PX4's modules were up (80 ms = 20 steps)
     assert s.sensor_messages - s.actuator_messages == pytest.approx(20, abs=2)
     assert flight.stale == set()
-    assert flight.groups_accepted["accel"] == flight.groups_accepted["gyro"] == s.sensor_messages
+    # (the last message or two may be sent while the fake PX4 is already closing)
+    assert flight.groups_accepted["accel"] == flight.groups_accepted["gyro"] == flight.sensors_received
+    assert s.sensor_messages - 2 <= flight.sensors_received <= s.sensor_messages
     assert flight.groups_accepted["mag"] == flight.groups_accepted["baro"] == pytest.approx(s.sensor_messages / 5, abs=1)
     assert flight.gps_received == pytest.approx(s.sensor_messages / 25, abs=2)
     # HIL_STATE_QUATERNION at the 5000 us PX4 asked for: 200 Hz against 250 Hz steps
