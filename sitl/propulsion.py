@@ -12,16 +12,19 @@ Levels (``LEVELS``), all sharing the propeller load and the battery (battery.py)
   with eq. 39 for the current. The power that spins the rotor up is left out: eq. 1.17 imposes speed
   steps no real drive could power (a 0-to-1 throttle step of a 10-inch rotor with T_m = 20 ms asks
   several kW). The speed does not depend on the bus voltage: no sag at this level.
-- ``averaged``: the motor as its DC equivalent over a commutation interval. With 120-degree
-  commutation two phases carry the current i in series and their back-EMFs are on the flat tops of
-  eq. 32, so the line sees R, L and 2 k_e w, and d V_dd on average (complementary PWM):
-  L di/dt = d V_dd - 2 k_e w - R i, M_e = 2 k_e i, i_dc = d i. The current is integrated exactly
-  over each sub-step (voltage and speed held) and the bus voltage is solved implicitly with the
-  battery's R_S (the sub-step may be longer than L/R). Commutation transients are neglected.
+- ``averaged``: the motor averaged over a commutation interval (``sector_average``): the periodic
+  state of the 120-degree drive over two sectors, each a commutation (outgoing current decaying
+  through a diode, solved per phase with R and the outgoing back-EMF ramp) followed by the line
+  2 L_ph di/dt = d V_dd - 2 k_e w - 2 R_ph i. Sector means give M_e = 2 k_e i_T, the copper loss and
+  i_dc from the power balance. The windings' L/R is taken as settled within a sub-step; the bus
+  voltage is set linearly implicitly (the sub-step may be longer than L/R). Agrees with
+  ``switching`` within 0.2 % rpm, 0.5 % current in steady state; a plain DC equivalent that
+  ignored the commutation would be 4-7 % fast at full throttle.
 - ``switching``: three phase currents, the rotor's electrical angle, the commutation table and
   the diodes of the open leg resolved (bldc_motor.py, inverter.py, esc.py). Sub-steps end exactly
-  at every commutation and are at most ``electrical_substep_s``; the bus voltage is held over one
-  such interval (the battery's current from the previous one). PWM is averaged over its period.
+  at every commutation and diode turn-off, and are at most ``electrical_substep_s`` while a
+  commutation is in progress; between them the exact line solution runs to the next event. The
+  bus voltage is held over ``BUS_INTERVAL_S``. PWM is averaged over its period.
 
 The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2, frozen over dt.
 
