@@ -181,6 +181,54 @@ class ActuatorMap:
         return ActuatorCommands(throttle, self.servo_min + 0.5 * (u + 1.0) * (self.servo_max - self.servo_min))
 
 
+class BatteryReporter:
+    """BATTERY_STATUS from the plant's battery to PX4's normal MAVLink receiver (opt-in).
+
+    PX4 ignores battery data on the simulator link; its MavlinkReceiver takes BATTERY_STATUS only with
+    PX4's own sysid and a compid other than its own (autopilot-protocols.md §1.3), so we send as sysid
+    1 + instance, compid 180 (MAV_COMP_ID_BATTERY), with PX4's battery simulator off (SIM_BAT_ENABLE 0).
+    Cell voltages in mV (unused cells 65535), current in cA, consumed mAh, remaining %.
+    Caution: a PX4 UDP MAVLink port takes the first local sender as its partner, so point this at a
+    port no ground station or offboard API uses (docs/px4.md)."""
+
+    INTERVAL_US = 100_000               # 10 Hz of sim time
+
+    def __init__(self, port: int, sysid: int, cells: int, host: str = "127.0.0.1"):
+        if not 1 <= cells <= 10:
+            raise ValueError(f"battery cells {cells}: BATTERY_STATUS carries 1..10 cell voltages")
+        self.peer = (host, port)
+        self.cells = cells
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_BATTERY)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, 0))
+        self.next_us = 0
+        self.sent = 0
+
+    def pack(self, truth: Truth) -> bytes:
+        cell_mv = _i(truth.battery_voltage_v / self.cells * 1000.0, 0, 65534)
+        voltages = [cell_mv] * self.cells + [65535] * (10 - self.cells)
+        return mavlink.MAVLink_battery_status_message(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
+            _i(truth.battery_current_a * 100.0, -32768, 32767), _i(truth.battery_consumed_mah, 0, 2**31 - 1),
+            -1, _i(truth.battery_soc * 100.0, 0, 100), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
+            [0, 0, 0, 0], 0, 0).pack(self.mav)
+
+    def publish(self, truth: Truth) -> None:
+        if truth.time_us < self.next_us and truth.time_us >= self.next_us - self.INTERVAL_US:
+            return
+        self.next_us = truth.time_us + self.INTERVAL_US
+        if not (math.isfinite(truth.battery_voltage_v) and math.isfinite(truth.battery_current_a)):
+            return
+        try:
+            self.sock.sendto(self.pack(truth), self.peer)
+            self.sent += 1
+        except OSError:
+            pass                          # PX4 not (yet) listening
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 @dataclass
 class LinkStats:
     """Counters a user or a test can read (``Px4Link.stats``)."""
@@ -327,7 +375,7 @@ class Px4Link:
     def __init__(self, airframe: Airframe, *, instance: int = 0, udp: bool = False, host: str = "127.0.0.1",
                  port: int | None = None, home: Home | None = None, sensor_config: SensorConfig = SensorConfig(),
                  step_us: int = DEFAULT_STEP_US, lockstep_timeout_s: float = 0.05,
-                 utc_start_us: int | None = None, log=print):
+                 utc_start_us: int | None = None, battery_port: int | None = None, log=print):
         if not 0 <= instance <= 100:
             raise ValueError(f"instance {instance}: expected 0..100")
         if step_us <= 0:
@@ -348,6 +396,13 @@ class Px4Link:
         port = base + instance if port is None else port
         self.transport = _Udp(host, port) if udp else _Tcp(host, port)
         self.endpoint = self.transport.describe()
+        self.battery: BatteryReporter | None = None
+        if battery_port is not None:
+            if "battery" not in airframe.sections:
+                self.transport.close()
+                raise ValueError(f"{airframe.path}: no [battery] section to report to PX4")
+            self.battery = BatteryReporter(battery_port, 1 + instance, airframe.section("battery")["cells_in_series"],
+                                           host)
         self._enc = Encoder()
         self._closed = False
         self._connected = udp            # UDP: we talk first, from the start
@@ -364,6 +419,8 @@ class Px4Link:
     def publish(self, truth: Truth) -> None:
         if not self._connected:
             return
+        if self.battery is not None:
+            self.battery.publish(truth)
         if self._origin_us is None:
             self._origin_us = truth.time_us - self._first_px4_time_us
         t = truth.time_us - self._origin_us
@@ -416,6 +473,8 @@ class Px4Link:
         if not self._closed:
             self._closed = True
             self.transport.close()
+            if self.battery is not None:
+                self.battery.close()
 
     # -- sessions ------------------------------------------------------------------------------
     def _new_session(self, keep_time: bool = False) -> None:

@@ -144,6 +144,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--udp", action="store_true",
                    help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
     p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
+    p.add_argument("--px4-battery-port", type=int, default=None, metavar="PORT",
+                   help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
     from sitl.monitoring import add_monitoring_arguments
     add_monitoring_arguments(p)
 
@@ -160,7 +162,7 @@ def run_command(args: argparse.Namespace) -> int:
             check_speed(speed)
         home = Home.from_env()
         plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-        kw = {"home": home} if args.autopilot == "px4" else {}
+        kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
         from sitl.monitoring import attach_monitoring
         try:

@@ -22,7 +22,8 @@ What it writes (PX4 v1.16 parameter names, autopilot-protocols.md §1.7, §3.3; 
 - ``THR_MDL_FAC 1`` (thrust ~ u^2, which the propeller gives) and ``MPC_THR_HOVER`` = hover thrust /
   full thrust, so PX4's hover estimate starts where the plant hovers.
 - PX4's own battery simulator stays on (``SIM_BAT_ENABLE``): PX4 ignores battery data on the
-  simulator link (§1.3), and the plant's battery is not yet forwarded to PX4's normal MAVLink port.
+  simulator link (§1.3); the plant's battery reaches PX4 only with ``sitl run --px4-battery-port``
+  (``mavlink_bridge.px4.BatteryReporter``, docs/px4.md), which needs ``SIM_BAT_ENABLE 0``.
 """
 from __future__ import annotations
 

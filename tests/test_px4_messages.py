@@ -183,3 +183,31 @@ def test_actuator_map_follows_the_px4_channels_of_the_airframe():
     c = np.zeros(16)
     c[list(hexa.section("px4")["motor_channels"])] = np.linspace(0.1, 0.6, 6)
     assert amap.decode(c, 129).rotor_throttle == pytest.approx(np.linspace(0.1, 0.6, 6))
+
+
+def test_battery_status_reaches_a_mavlink_port_as_px4s_receiver_wants_it():
+    """sysid = PX4's (1 + instance), compid not PX4's (1), cell voltages in mV, cA, mAh, %, 10 Hz."""
+    import dataclasses
+    import socket
+
+    from tests.test_sensors import truth_at
+    from mavlink_bridge.px4 import BatteryReporter
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as px4_port:
+        px4_port.bind(("127.0.0.1", 0))
+        px4_port.settimeout(5.0)
+        rep = BatteryReporter(px4_port.getsockname()[1], sysid=3, cells=4)
+        try:
+            for k in range(50):                     # 0.2 s of sim time at 250 Hz: 2 reports (t = 4 ms, 104 ms)
+                rep.publish(dataclasses.replace(truth_at(4000 * (k + 1)), battery_voltage_v=15.2,
+                                                battery_current_a=12.34, battery_soc=0.8, battery_consumed_mah=321.6))
+            parser = mavlink.MAVLink(None)
+            msgs = [parser.parse_buffer(px4_port.recv(512))[0] for _ in range(rep.sent)]
+        finally:
+            rep.close()
+    assert rep.sent == 2
+    m = msgs[0]
+    assert m.get_type() == "BATTERY_STATUS"
+    assert (m.get_srcSystem(), m.get_srcComponent()) == (3, 180)
+    assert list(m.voltages) == [3800] * 4 + [65535] * 6
+    assert m.current_battery == 1234 and m.current_consumed == 322 and m.battery_remaining == 80
