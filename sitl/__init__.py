@@ -12,15 +12,18 @@ __version__ = "0.1.0"
 
 
 def _numba_cache_dir() -> Path:
-    """A numba cache folder per version of this package's sources.
+    """A numba cache folder per version of this package's compiled modules.
 
     numba's cache=True checks only the source file of the function it loads, not the functions it
     calls from other modules, so a cached kernel would keep an edited frame or propeller model; a
-    folder keyed by the hash of every module here cannot go stale."""
+    folder keyed by the hash of every module that uses numba cannot go stale (and editing a module
+    without compiled code recompiles nothing)."""
     digest = hashlib.sha1()
     for path in sorted(Path(__file__).parent.glob("*.py")):
-        digest.update(path.name.encode())
-        digest.update(path.read_bytes())
+        source = path.read_bytes()
+        if b"numba" in source:
+            digest.update(path.name.encode())
+            digest.update(source)
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return base / "sitl-multicopter" / f"numba-{digest.hexdigest()[:16]}"
 

@@ -16,8 +16,10 @@ SLIP_SPEED_M_S = 0.05
 
 
 def build_gear_params(airframe) -> tuple[np.ndarray, np.ndarray]:
+    """Contact points: the landing-gear feet, then the rotor hubs, which only touch the ground when
+    the vehicle lies on its side or upside down (after a crash it rests on its arms, not its CoG)."""
     g = airframe.section("landing_gear")
-    points = np.array(g["contact_points_m"], float)
+    points = np.vstack([np.array(g["contact_points_m"], float)] + [r.position_m for r in airframe.rotors])
     params = np.zeros(G_SIZE)
     params[G_STIFFNESS], params[G_DAMPING] = g["stiffness_n_m"], g["damping_n_s_m"]
     params[G_FRICTION], params[G_SLIP_SPEED] = g["friction_coefficient"], SLIP_SPEED_M_S

@@ -18,8 +18,7 @@ from sitl.ardupilot_params import (MOTOR_LAYOUTS, ardupilot_outputs, generate_pa
                                    stale_params, thrust_curve)
 
 ROOT = Path(__file__).resolve().parent.parent
-# hexa_x spins the mirror way of every ArduPilot hexa X (see its [ardupilot] section)
-FLYABLE = [p.stem for p in shipped_airframes() if p.stem != "hexa_x"]
+FLYABLE = [p.stem for p in shipped_airframes()]
 
 
 def raw(name: str) -> dict:

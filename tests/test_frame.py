@@ -38,12 +38,12 @@ def test_allocation_from_geometry_equals_the_printed_matrix(name):
     assert np.allclose(allocation_matrix(a), expected, rtol=1e-12, atol=1e-15)
 
 
-def test_hexa_x_is_the_printed_hexa_turned_by_30_degrees():
+def test_hexa_x_is_the_printed_hexa_turned_by_minus_30_degrees():
     a = load_airframe(resolve_airframe_path("hexa_x"))
     p = a.propeller
     m = printed_matrix("hexa_plus", p["thrust_coefficient_n_s2"], p["torque_coefficient_n_m_s2"], 0.225)
-    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
-    # turning the rotors by +30 deg turns their moment arms: tau' = Rz(30) tau
+    c, s = math.cos(math.radians(-30)), math.sin(math.radians(-30))
+    # turning the rotors by -30 deg turns their moment arms: tau' = Rz(-30) tau
     turned = m.copy()
     turned[1] = c * m[1] - s * m[2]
     turned[2] = s * m[1] + c * m[2]
