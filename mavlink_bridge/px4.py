@@ -358,8 +358,12 @@ class _Udp:
                 data, _ = self.sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 break
-            except OSError:
+            except ConnectionRefusedError:
                 continue    # ICMP port unreachable from an earlier datagram
+            except OSError:
+                if self.sock.fileno() < 0:
+                    break   # closed (shutdown from another thread)
+                raise
             chunks.append(data)
         return b"".join(chunks)
 
