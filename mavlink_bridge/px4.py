@@ -416,6 +416,11 @@ class Px4Link:
 
     # -- AutopilotLink -------------------------------------------------------------------------
     @property
+    def armed(self) -> bool:
+        """PX4's SAFETY_ARMED bit in its latest HIL_ACTUATOR_CONTROLS."""
+        return self._armed
+
+    @property
     def wants_real_time(self) -> bool:
         """Before lockstep engages, PX4's rcS runs on the wall clock: pace at real time (§2.5)."""
         return not self._lockstep

@@ -173,7 +173,8 @@ def run_command(args: argparse.Namespace) -> int:
     except (AirframeError, ValueError, OSError) as e:
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
-    pace = "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time"
+    pace = ("paced by the autopilot" if link.paces_itself else
+            "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
          f"{getattr(link, 'endpoint', '?')}")
     host, port = monitoring.monitor.endpoint

@@ -125,7 +125,6 @@ class ReferenceController:
     def reset(self) -> None:
         self.vel_int = np.zeros(3)
         self.rate_int = np.zeros(3)
-        self.last_thrust_n = np.zeros(len(self.airframe.rotors))
 
     def update(self, state: VehicleState, position_sp_ned_m, yaw_sp_rad: float, dt_s: float,
                integrate: bool = True) -> np.ndarray:
@@ -186,7 +185,6 @@ class ReferenceController:
         if self.yaw_servo < 0:
             demand.append(moment[2])
         thrust = np.clip(self.allocation @ np.array(demand), 0.0, self.max_thrust)
-        self.last_thrust_n = thrust
         out = np.zeros(N_OUTPUTS)
         throttle = self.hover_throttle * np.sqrt(thrust / self.hover_thrust)
         out[self.motor_channels] = np.clip(throttle, 0.0, 1.0)
