@@ -21,9 +21,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
+
+import numpy as np
 
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
+from sitl.types import ActuatorCommands
 
 
 def speed_from_env(env=None) -> float:
@@ -91,6 +93,10 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``)."""
     stats = LoopStats() if stats is None else stats
     t_start = time.perf_counter()
+    # One throw-away step first: the plant's first step compiles its kernel (seconds), which a PX4
+    # that has just connected would see as a silent simulator ("poll timeout" each second).
+    n_rotors, n_servos = len(plant.airframe.rotors), len(plant.airframe.servos)
+    plant.step(ActuatorCommands(np.zeros(n_rotors), np.zeros(n_servos), np.zeros(n_rotors)), 4000)
     plant.reset()
     link.publish(plant.truth())
     paces_itself = bool(link.paces_itself)

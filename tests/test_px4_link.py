@@ -79,7 +79,7 @@ class RawPx4:
         out, self.queue = self.queue, []
         return out
 
-    def next(self, kind: str, timeout_s: float = 5.0):
+    def next(self, kind: str, timeout_s: float = 60.0):          # the first step may compile the plant
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for i, m in enumerate(self.queue):
