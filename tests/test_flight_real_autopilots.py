@@ -1,0 +1,41 @@
+"""The flight the users run: a real ArduCopter or PX4 SITL flies our plant (take off to 10 m, hold
+20 s, a four-waypoint square, land), measured against the plant's truth.
+
+Skipped unless SITL_ARDUCOPTER / SITL_PX4_BUILD name the autopilot builds (see sitl/pytest_plugin.py);
+CI has neither, so these run on a developer's machine:
+    SITL_ARDUCOPTER=$AP/build/sitl/bin/arducopter SITL_PX4_BUILD=$PX4/build/px4_sitl_default \\
+        python3 -m pytest -q tests/test_flight_real_autopilots.py
+"""
+from __future__ import annotations
+
+import pytest
+
+from mavlink_bridge.autopilot_client import AutopilotClient
+from sitl.flight_test import fly_standard_flight
+
+
+def check(report):
+    print(report)
+    assert report.hold_error_m < 1.5
+    assert report.mission_path_error_m < 4.0
+    assert report.landing_error_m < 3.0
+
+
+@pytest.mark.parametrize("airframe", ["tricopter", "quad_x", "hexa_x"])
+def test_arducopter_flies_the_standard_flight(sim_daemon, arducopter, airframe):
+    with sim_daemon(airframe, autopilot="ardupilot") as sim, arducopter(airframe) as copter:
+        ap = AutopilotClient(copter.gcs_url)
+        try:
+            check(fly_standard_flight(ap, sim.monitor()))
+        finally:
+            ap.close()
+
+
+@pytest.mark.parametrize("airframe", ["quad_x", "hexa_x", "tricopter"])
+def test_px4_flies_the_standard_flight(sim_daemon, px4, airframe):
+    with sim_daemon(airframe, autopilot="px4") as sim, px4(airframe) as autopilot:
+        ap = AutopilotClient(autopilot.gcs_url)
+        try:
+            check(fly_standard_flight(ap, sim.monitor()))
+        finally:
+            ap.close()
