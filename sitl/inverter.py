@@ -21,6 +21,11 @@ the leg floats at the star point plus its back-EMF, v = v_n + e, until that woul
 where the diode starts to conduct again. With the ESC off all six switches are open.
 
 DC-link current: i_dc = sum over legs of (fraction of time the upper device conducts) x i_leg.
+
+Open phase (a fault, issue 6): one winding disconnected (a broken lead or solder joint). Its leg is
+held open and carries no current; unlike an undriven leg its terminal is not clamped by the
+diodes (the wire is cut between them and the winding), so the two other phases form the only
+path: they carry current only when both have a defined voltage (driven, or a diode conducting).
 """
 from __future__ import annotations
 
@@ -40,14 +45,17 @@ def commutation(sector):
 
 
 @njit(cache=True, error_model="numpy")
-def leg_voltages(on, high, low, duty, v_dd, i, e, v, up):
+def leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut=-1):
     """Leg voltages v (midpoint reference) and upper-device conduction fractions up.
 
     on: the ESC drives (high, low) with duty; otherwise all switches are open.
-    i: phase currents, e: phase back-EMFs. Returns ALL_KNOWN when the three legs have a defined
-    voltage, the index of the one open (floating, zero-current) leg, or NO_PATH when no current
-    can flow (ESC off, currents zero, line back-EMF below the bus voltage).
+    i: phase currents, e: phase back-EMFs, cut: the disconnected phase (-1: none). Returns
+    ALL_KNOWN when the three legs have a defined voltage, the index of the one open (floating,
+    zero-current) leg, or NO_PATH when no current can flow (ESC off, currents zero, line back-EMF
+    below the bus voltage; with a cut phase also: only one other leg has a defined voltage).
     """
+    if cut >= 0:
+        return _legs_with_cut(on, high, low, duty, v_dd, i, e, v, up, cut)
     half = 0.5 * v_dd
     n_open = 0
     open_leg = -1
@@ -97,6 +105,63 @@ def leg_voltages(on, high, low, duty, v_dd, i, e, v, up):
     f = 3 - hi - lo
     v[f] = 0.5 * (v[hi] + v[lo] - e[hi] - e[lo]) + e[f]
     return f
+
+
+@njit(cache=True, error_model="numpy")
+def _leg(on, high, low, duty, half, i, x, v, up):
+    """Voltage of a connected leg x if defined (driven, or its diode conducting); False if floating."""
+    up[x] = 0.0
+    if on and x == high:
+        v[x] = (2.0 * duty - 1.0) * half
+        up[x] = duty
+    elif on and x == low:
+        v[x] = -half
+    elif i[x] > 0.0:
+        v[x] = -half
+    elif i[x] < 0.0:
+        v[x] = half
+        up[x] = 1.0
+    else:
+        return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _legs_with_cut(on, high, low, duty, v_dd, i, e, v, up, cut):
+    """leg_voltages with phase cut disconnected: the line x-y of the two others is the only path.
+
+    A floating leg (no current, undriven) of the pair gets a defined voltage only where its
+    terminal, at the other leg's voltage plus the line back-EMF (no current: no drop), would
+    leave the rails: its diode then conducts. Returns cut (the line carries current) or NO_PATH.
+    """
+    half = 0.5 * v_dd
+    x = (cut + 1) % 3
+    y = (cut + 2) % 3
+    up[cut] = 0.0
+    v[cut] = 0.0
+    kx = _leg(on, high, low, duty, half, i, x, v, up)
+    ky = _leg(on, high, low, duty, half, i, y, v, up)
+    if not kx and not ky:
+        # both float: the diodes rectify the line back-EMF if it exceeds V_dd
+        if abs(e[x] - e[y]) <= v_dd:
+            return NO_PATH
+        hi, lo = (x, y) if e[x] > e[y] else (y, x)
+        v[hi] = half
+        up[hi] = 1.0
+        v[lo] = -half
+        return cut
+    if kx and ky:
+        return cut
+    known, free = (x, y) if kx else (y, x)
+    v_f = v[known] - e[known] + e[free]
+    if v_f > half:
+        v[free] = half
+        up[free] = 1.0
+        return cut
+    if v_f < -half:
+        v[free] = -half
+        return cut
+    return NO_PATH
 
 
 @njit(cache=True, error_model="numpy")

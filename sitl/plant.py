@@ -167,6 +167,12 @@ class Plant:
         self._faults_active = bool(np.any(f.motor_failed) or np.any(f.motor_efficiency != 1.0)
                                    or np.any(~np.isnan(f.servo_jam_rad)))
 
+    def set_drive_fault(self, rotor: int, open_phase: int | None = None, desync: bool | None = None) -> None:
+        """Open one phase of a motor (0 none, 1/2/3 phase a/b/c) or desynchronise its ESC (bool),
+        from the next step on (propulsion.py; what each level does: docs/electrical.md section 8).
+        Raises ValueError if the rotor or value is out of range or the fidelity cannot represent it."""
+        propulsion.set_drive_fault(self.propulsion, rotor, open_phase, desync)
+
     def set_wind(self, wind_ned_m_s) -> None:
         w = np.asarray(wind_ned_m_s, float)
         if w.shape != (3,) or not np.all(np.isfinite(w)):

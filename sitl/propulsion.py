@@ -58,13 +58,24 @@ MECHANICAL, FIRST_ORDER, AVERAGED, SWITCHING = 0, 1, 2, 3
 
 # drive_params columns (one row per rotor)
 (FO_SLOPE, FO_OFFSET, FO_TAU, FO_EFF, R_PH, L_PH, KE, POLE_PAIRS, DAMPING, FRICTION, INERTIA, DEAD_BAND,
- SLEW, ADVANCE, H_SWITCH, H_AVG, QUIESCENT, CURVE) = range(18)
+ SLEW, ADVANCE, H_SWITCH, H_AVG, QUIESCENT, OPEN_PHASE, DESYNC, CURVE) = range(20)
 DRIVE_PARAM_SIZE = CURVE + CURVE_POINTS   # CURVE ...: the ESC's duty curve (esc.py)
 # drive_state columns
-W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, E_ESC, DRIVE_STATE_SIZE = range(12)
+(W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, E_ESC, SYNC_LOST, EST_THETA, EST_RATE,
+ DRIVE_STATE_SIZE) = range(15)
 BATTERY_STATE_SIZE = battery.STATE_SIZE
 # switching: the bus voltage is held over intervals of at most this (s)
 BUS_INTERVAL_S = 1.0e-3
+# drive faults (columns OPEN_PHASE, DESYNC): what each level does is in docs/electrical.md section 8
+OPEN_PHASE_LEVELS = (AVERAGED, SWITCHING)
+DESYNC_LEVELS = (FIRST_ORDER, AVERAGED, SWITCHING)
+# ESC desync: a false zero crossing seen half-way to the true one (a demagnetisation spike or noise
+# on the floating phase). The ESC commutates half a sector (30 electrical degrees) early and
+# measures half the sector time, so it commutates twice as fast from then on; finding no true zero
+# crossing in its window it keeps that timing (here: until the fault is cleared). A synchronous
+# motor cannot follow a field at twice its speed: the field slips past the rotor.
+DESYNC_LEAD_RAD = math.pi / 6.0
+DESYNC_RATE_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -142,6 +153,34 @@ def with_supply(model: PropulsionModel, voltage_v: float) -> PropulsionModel:
     """The same drive chain fed by an ideal supply of voltage_v instead of the battery (thrust stand)."""
     bp, table, soc0 = battery.ideal_source(voltage_v)
     return PropulsionModel(model.level, model.drive_params, bp, table, model.n_rotors, soc0, model.fidelity)
+
+
+def set_drive_fault(model: PropulsionModel, rotor: int, open_phase: int | None = None,
+                    desync: bool | None = None) -> None:
+    """Set a motor's drive faults in model.drive_params (read by the kernel at every step).
+
+    open_phase: 0 none, 1/2/3 phase a/b/c disconnected (averaged and switching only: first_order
+    has no windings, and how much an open phase costs depends on the windings' L / R against the
+    sector time, which eq. 1.17 does not know). desync: the ESC loses the rotor's angle (first_order,
+    averaged and switching). None leaves that fault as it is. ValueError names what is refused.
+    """
+    if not 0 <= rotor < model.n_rotors:
+        raise ValueError(f"rotor must be 0..{model.n_rotors - 1}, got {rotor}")
+    if open_phase is not None:
+        if open_phase not in (0, 1, 2, 3):
+            raise ValueError(f"open phase must be 0 (none), 1, 2 or 3 (a, b, c), got {open_phase!r}")
+        if open_phase and model.level not in OPEN_PHASE_LEVELS:
+            raise ValueError(f"an open phase needs fidelity averaged or switching (this plant: {model.fidelity})")
+    if desync is not None:
+        if desync not in (0, 1, False, True):
+            raise ValueError(f"desync must be 0 or 1, got {desync!r}")
+        if desync and model.level not in DESYNC_LEVELS:
+            raise ValueError(f"an ESC desync needs fidelity first_order, averaged or switching "
+                             f"(this plant: {model.fidelity})")
+    if open_phase is not None:
+        model.drive_params[rotor, OPEN_PHASE] = open_phase
+    if desync is not None:
+        model.drive_params[rotor, DESYNC] = 1.0 if desync else 0.0
 
 
 def initial_drive_state(model: PropulsionModel) -> np.ndarray:
@@ -234,6 +273,8 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
         w0 = drive_state[r, W]
         # the steady speed cannot be negative (w_b < 0 at low throttle)
         target = max(p[r, FO_SLOPE] * command[r] + p[r, FO_OFFSET], 0.0)
+        if p[r, DESYNC] != 0.0:
+            target = 0.0     # a desynchronised ESC's drive gives no mean torque: the rotor spins down
         w1 = target + (w0 - target) * math.exp(-dt / p[r, FO_TAU])
         w_mid = 0.5 * (w0 + w1)
         shaft = load_coef[r] * w_mid * w_mid * w_mid
@@ -353,10 +394,84 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
 
 
 @njit(cache=True, error_model="numpy")
-def _averaged_drive(on, duty, v_dd, w, p, i_start):
-    """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor."""
+def _decay(i0, a0, a1, r_ph, l_ph, t_max):
+    """A line current i0 > 0 decaying through a diode, L_ph di/dt = a0 + a1 t - R_ph i (per phase),
+    until it reaches zero (Newton from the linear estimate; at most t_max). Returns (duration,
+    integral of i, integral of t i, integral of i^2 taken linear)."""
+    tau = l_ph / r_ph
+    rate = r_ph * i0 - a0
+    t_d = min(l_ph * i0 / rate, t_max) if rate > 0.0 else t_max
+    for _ in range(3):
+        ex = math.exp(-t_d / tau)
+        y = _ramp_response(i0, a0, a1, r_ph, tau, t_d, ex)[0]
+        dy = (a0 + a1 * t_d - r_ph * y) / l_ph
+        if dy >= 0.0:
+            t_d = t_max
+            break
+        t_d = min(max(t_d - y / dy, 0.0), t_max)
+    _y, integral, t_integral = _ramp_response(i0, a0, a1, r_ph, tau, t_d, math.exp(-t_d / tau))
+    return t_d, integral, t_integral, t_d * i0 * i0 / 3.0
+
+
+@njit(cache=True, error_model="numpy")
+def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
+    """Mean torque current and mean sum i_x^2 over an electrical period with one phase open.
+
+    Derived from the 120-degree drive (inverter.py, Table 1): each phase is driven in four of the
+    six sectors, so with one open only the two sectors in which it is the undriven phase have a
+    current path. Each of them starts from zero current (the two sectors before needed the open
+    phase) on the line 2 L_ph di/dt = d V - 2 E - 2 R_ph i, torque current i; at its end the
+    outgoing phase's current decays through its diode while its back-EMF ramps down (line
+    back-EMF 2 E (1 - t / T_s), torque current (1 - t / T_s) i): after the high-side phase leaves,
+    the line sees 0 V (L_ph di/dt = -E (1 - t / T_s) - R_ph i); after the low-side one,
+    -(1 - d) V. The other four sectors give no torque. Motoring only (d V > 2 E).
+    """
+    tau = l_ph / r_ph
+    half_u = 0.5 * (duty * v_dd - 2.0 * e)
+    a = math.exp(-t_s / tau)
+    i_end = exponential_current(0.0, half_u, r_ph, a)
+    torque_int = 2.0 * mean_current(0.0, half_u, r_ph, a, tau, t_s) * t_s
+    square_int = 4.0 * square_integral(0.0, half_u, r_ph, a, tau, t_s)
+    for a0 in (-e, -0.5 * (1.0 - duty) * v_dd - e):
+        _t, integral, t_integral, sq = _decay(i_end, a0, e / t_s, r_ph, l_ph, t_s)
+        torque_int += integral - t_integral / t_s
+        square_int += 2.0 * sq
+    return torque_int / (6.0 * t_s), square_int / (6.0 * t_s)
+
+
+@njit(cache=True, error_model="numpy")
+def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
+    """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor.
+
+    Faults (derivations in docs/electrical.md section 8): an open phase conducts in two sectors of
+    six (open_phase_average). A desynchronised ESC (est_rate >= 0: it commutates at that
+    electrical rate whatever the rotor does) makes its field slip past the rotor. By superposition
+    (the conducting pattern taken as the applied one) the winding current is the response to the
+    applied voltage plus that to the back-EMF; over a slip cycle they are uncorrelated, so
+    - the applied part gives no mean torque, and draws from the bus its copper loss: the duty
+      commutated at est_rate against no back-EMF (sector_average with E = 0);
+    - the back-EMF part is the rotor driving its windings through the bridge, a brake: the back-EMF
+      of the conducting pair, slipping past it, has the mean square (20/9) E^2 (eq. 32's line
+      trapezoid over a slip cycle), at the rotor's electrical speed w_e, through R_l = 2 R_ph,
+      L_l = 2 L_ph: P_b = (20/9) E^2 R_l / (R_l^2 + (w_e L_l)^2), from the shaft (M_e = -P_b / w).
+    """
     r_ph = p[R_PH]
     e = p[KE] * w
+    cut = p[OPEN_PHASE] != 0.0
+    if est_rate >= 0.0:
+        share = 1.0 / 3.0 if cut else 1.0
+        r_line = 2.0 * r_ph
+        x_line = 2.0 * p[L_PH] * p[POLE_PAIRS] * w
+        brake = share * 20.0 / 9.0 * e * e * r_line / (r_line * r_line + x_line * x_line) if on else 0.0
+        i_t = -brake / (2.0 * e) if e > 0.0 else 0.0
+        if not on:
+            applied = 0.0
+        elif est_rate > 0.0:
+            applied = r_ph * sector_average(duty, v_dd, 0.0, r_ph, p[L_PH], math.pi / (3.0 * est_rate), 0.0, 50)[1]
+        else:
+            applied = r_ph * 2.0 * (duty * v_dd / (2.0 * r_ph)) ** 2   # commutation stopped: one sector held
+        applied *= share
+        return i_t, applied / v_dd if v_dd > 0.0 else 0.0, applied + brake, 0.0
     if on:
         u = duty * v_dd - 2.0 * e
     elif 2.0 * e > v_dd:
@@ -364,7 +479,13 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start):
     else:
         return 0.0, 0.0, 0.0, 0.0
     peak = 0.0
-    if on and u > 0.0 and w > 0.0:
+    if cut and on and u > 0.0 and w > 0.0:
+        i_t, sq = open_phase_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w))
+    elif cut:
+        # regeneration, rectification or stall: the DC equivalent in the two sectors of six with a path
+        i_t = u / (6.0 * r_ph)
+        sq = 2.0 * i_t * i_t * 3.0
+    elif on and u > 0.0 and w > 0.0:
         # warm-started: one map iteration per sub-step tracks the periodic state
         i_t, sq, peak = sector_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w),
                                        i_start, 1 if i_start > 0.0 else 4)
@@ -406,7 +527,9 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         total = 0.0
         for r in range(n):
             w = drive_state[r, W]
-            i_t, i_dc, copper, peak = _averaged_drive(on[r], drive_state[r, DUTY], v, w, p[r], drive_state[r, IC])
+            est_rate = drive_state[r, EST_RATE] if _track_sync(drive_state[r], p[r], p[r, POLE_PAIRS] * w) else -1.0
+            i_t, i_dc, copper, peak = _averaged_drive(on[r], drive_state[r, DUTY], v, w, p[r], drive_state[r, IC],
+                                                      est_rate)
             i_dc += p[r, QUIESCENT]
             drive_state[r, E_ESC] += v * p[r, QUIESCENT] * h
             total += i_dc
@@ -426,6 +549,24 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
 
 
 @njit(cache=True, error_model="numpy")
+def _track_sync(ds, p, w_e):
+    """Start or end an ESC desync (DESYNC column) for one rotor; True while the ESC has lost it.
+
+    On losing sync the ESC's angle estimate (EST_THETA) is set DESYNC_LEAD_RAD ahead of the rotor
+    and its rate (EST_RATE) to DESYNC_RATE_FACTOR times the present electrical speed (see
+    DESYNC_LEAD_RAD)."""
+    if p[DESYNC] != 0.0:
+        if ds[SYNC_LOST] == 0.0:
+            ds[SYNC_LOST] = 1.0
+            ds[EST_RATE] = DESYNC_RATE_FACTOR * w_e
+            est = ds[THETA] + DESYNC_LEAD_RAD
+            ds[EST_THETA] = est - 2.0 * math.pi if est >= 2.0 * math.pi else est
+        return True
+    ds[SYNC_LOST] = 0.0
+    return False
+
+
+@njit(cache=True, error_model="numpy")
 def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
     """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
 
@@ -435,6 +576,14 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     flat tops of their back-EMFs, so the exponential line solution is exact up to the next event
     (with timing advance the tops are not aligned with the sectors: electrical_substep_s again);
     the open leg's terminal is checked against the rails at both ends of the step.
+
+    Faults: an open phase (OPEN_PHASE = 1, 2, 3 for a, b, c) is a leg held open whose current is
+    zero (inverter.leg_voltages with cut). ESC desync (DESYNC = 1): when it sets in, the ESC's
+    estimate of the electrical angle jumps DESYNC_LEAD_RAD ahead of the rotor and from then on
+    advances at DESYNC_RATE_FACTOR times the electrical speed at that moment, whatever the rotor
+    does: the ESC commutates from its estimate, the back-EMF follows the rotor. Cleared, the ESC
+    finds the rotor again (the ideal angle sensor). With either fault the sub-steps are at most
+    electrical_substep_s (back-EMF ramps and sectors no longer line up).
     """
     r_ph = p[R_PH]
     tau = p[L_PH] / r_ph
@@ -444,21 +593,35 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     charge = 0.0
     half = 0.5 * v_dd
     target, on = throttle_to_duty(throttle, p[DEAD_BAND], p[CURVE:CURVE + CURVE_POINTS])
+    cut = int(p[OPEN_PHASE]) - 1
+    if cut >= 0 and ds[IA + cut] != 0.0:
+        # the lead has just broken: its current stops (the arc's energy is not tracked)
+        line = 0.5 * (ds[IA + (cut + 1) % 3] - ds[IA + (cut + 2) % 3])
+        ds[IA + cut] = 0.0
+        ds[IA + (cut + 1) % 3] = line
+        ds[IA + (cut + 2) % 3] = -line
+    lost = _track_sync(ds, p, pp * ds[W])
+    fine = cut >= 0 or lost or p[ADVANCE] != 0.0
     while span - t > 1e-12:
         h = span - t
         w = ds[W]
-        k, rest = sector(ds[THETA], p[ADVANCE])
-        high, low = commutation(k)
         w_e = pp * w
-        at_commutation = w_e * h >= rest
+        if lost:
+            k, rest = sector(ds[EST_THETA], p[ADVANCE])
+            rate = ds[EST_RATE]
+        else:
+            k, rest = sector(ds[THETA], p[ADVANCE])
+            rate = w_e
+        high, low = commutation(k)
+        at_commutation = rate * h >= rest
         if at_commutation:
-            h = rest / w_e
+            h = rest / rate
         commutating = False
         for j in range(3):
             i[j] = ds[IA + j]
             if i[j] != 0.0 and not (on and (j == high or j == low)):
                 commutating = True
-        if (commutating or p[ADVANCE] != 0.0) and h > h_fine:
+        if (commutating or fine) and h > h_fine:
             h = h_fine
             at_commutation = False
         duty = ramp(ds[DUTY], target, p[SLEW], h) if on else 0.0
@@ -466,7 +629,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
         back_emf_shapes(ds[THETA] + 0.5 * w_e * h, f)
         for j in range(3):
             e[j] = p[KE] * w * f[j]
-        mode = leg_voltages(on, high, low, duty, v_dd, i, e, v, up)
+        mode = leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut)
         # driving voltage of each phase (ALL_KNOWN) or of the line x-y (one leg open), held over h
         r_eff = r_ph
         x, y, o = 0, 1, 2
@@ -487,7 +650,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             v_mid = 0.5 * (v[x] + v[y] - e[x] - e[y])
             f0 = 0.0
             f1 = 0.0
-            if abs(v_mid) + p[KE] * w > half:     # otherwise no back-EMF value can reach a rail
+            if o != cut and abs(v_mid) + p[KE] * w > half:   # otherwise no back-EMF value can reach a rail
                 f0 = back_emf_shapes_one(ds[THETA], o)
                 f1 = back_emf_shapes_one(ds[THETA] + w_e * h, o)
             v_end = v_mid + p[KE] * w * f1
@@ -517,7 +680,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             ds[IA + ends] = 0.0
             for j in range(3):
                 if j != ends:
-                    ds[IA + j] -= 0.5 * s
+                    ds[IA + j] = 0.0 if cut >= 0 else ds[IA + j] - 0.5 * s   # with a cut: no path left
             continue
         a = math.exp(-h / tau)
         sq = 0.0
@@ -544,7 +707,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             i1[ends] = 0.0
             for j in range(3):
                 if j != ends:
-                    i1[j] -= 0.5 * s
+                    i1[j] = 0.0 if cut >= 0 else i1[j] - 0.5 * s   # with a cut phase no path is left
         i_dc = dc_current(up, i_avg)
         charge += i_dc * h
         w1, m_fric, m_aero = shaft_speed_step(w, torque(p[KE], f, i_avg), load_coef, p[DAMPING], p[FRICTION],
@@ -554,7 +717,12 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             ds[IA + j] = i1[j]
         ds[W] = w1
         # the angle advances with the speed used to place the commutation (lands on it exactly)
-        theta = ds[THETA] + (rest if at_commutation else w_e * h)   # at most the next boundary
+        if lost:
+            theta = ds[THETA] + w_e * h
+            est = ds[EST_THETA] + (rest if at_commutation else rate * h)
+            ds[EST_THETA] = est - 2.0 * math.pi if est >= 2.0 * math.pi else est
+        else:
+            theta = ds[THETA] + (rest if at_commutation else w_e * h)   # at most the next boundary
         ds[THETA] = theta - 2.0 * math.pi if theta >= 2.0 * math.pi else theta
         ds[E_COPPER] += r_ph * sq
         ds[E_FRICTION] += m_fric * w_mid * h

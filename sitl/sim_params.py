@@ -24,6 +24,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
+from . import propulsion
 from .battery import B_CAPACITY_AS, B_RS, B_RT, B_SERIES, B_TAU
 from .wind import Wind
 
@@ -271,12 +272,32 @@ def plant_fault_params(plant) -> list[Param]:
     return params
 
 
+# --- drive faults (propulsion.set_drive_fault) ------------------------------------------------------
+def drive_fault_params(plant) -> list[Param]:
+    """Per motor: one open phase and an ESC desync, at the fidelity levels that represent them
+    (propulsion.OPEN_PHASE_LEVELS, DESYNC_LEVELS; the others do not list them)."""
+    level = propulsion.LEVELS[plant.fidelity]
+    params: list[Param] = []
+    for i, rotor in enumerate(plant.airframe.rotors):
+        n = i + 1
+        if level in propulsion.OPEN_PHASE_LEVELS:
+            params.append(Param(f"SIM_MOT{n}_OPEN", 0.0, 0.0, 3.0, f"motor {n} ({rotor.name}) open phase: 0 none, "
+                                "1 a, 2 b, 3 c (winding disconnected)",
+                                lambda v, i=i: plant.set_drive_fault(i, open_phase=int(v)), integer=True))
+        if level in propulsion.DESYNC_LEVELS:
+            params.append(Param(f"SIM_MOT{n}_DESYNC", 0.0, 0.0, 1.0, f"motor {n} ({rotor.name}) ESC desync: it "
+                                "loses the rotor's angle and commutates blind (0/1)",
+                                lambda v, i=i: plant.set_drive_fault(i, desync=bool(v)), integer=True))
+    return params
+
+
 # --- battery faults (sitl/battery.py's pack parameters, read by the kernel every step) -----------------
 def battery_fault_params(plant) -> list[Param]:
     """A weak, worn or damaged pack, by scaling battery.py's B_* pack parameters in place. The SOC is
     a state (eq. 38 divides by the capacity at every step), so a capacity scale set in flight makes
     the rest of the charge last that much less; a dead (shorted) cell leaves n - 1 cells to make the
-    open-circuit voltage E of eq. 39."""
+    open-circuit voltage E of eq. 39 and, being a short, n - 1 cells' resistance (R_S, R_T scale
+    with the cells in series; tau = R_T C_T does not, as C_T of the pack scales inversely)."""
     if plant.airframe.sections.get("battery") is None:
         return []
     bp = plant.propulsion.battery_params
@@ -288,8 +309,10 @@ def battery_fault_params(plant) -> list[Param]:
             state[key] = convert(v)
             bp[B_CAPACITY_AS] = base[B_CAPACITY_AS] * state["cap"]
             bp[B_SERIES] = base[B_SERIES] - state["dead"]
-            for k in (B_RS, B_RT, B_TAU):          # tau = R_T C_T: C_T unchanged
-                bp[k] = base[k] * state["res"]
+            cells_left = (base[B_SERIES] - state["dead"]) / base[B_SERIES]
+            for k in (B_RS, B_RT):
+                bp[k] = base[k] * state["res"] * cells_left
+            bp[B_TAU] = base[B_TAU] * state["res"]    # tau = R_T C_T: C_T unchanged by the scale
         return apply
 
     cells = int(base[B_SERIES])
@@ -303,8 +326,9 @@ def battery_fault_params(plant) -> list[Param]:
 
 
 def build_table(plant, wind: Wind, link=None) -> ParamTable:
-    """Every parameter of one vehicle: wind, plant and battery faults, then those of registered providers."""
-    table = ParamTable(wind_params(wind) + plant_fault_params(plant) + battery_fault_params(plant))
+    """Every parameter of one vehicle: wind, plant, battery and drive faults, then those of registered providers."""
+    table = ParamTable(wind_params(wind) + plant_fault_params(plant) + battery_fault_params(plant)
+                       + drive_fault_params(plant))
     context = SimContext(plant, wind, link)
     for provider in PROVIDERS:
         for p in provider(context):
