@@ -81,8 +81,35 @@ class _Process:
         return self.proc.returncode
 
 
-class SimDaemon:
-    """`sitl run` as a subprocess (one vehicle instance)."""
+class _Managed:
+    """A context that runs self.argv in self.workdir while it is entered; output kept in a log."""
+
+    argv: list
+    workdir: Path
+    env: dict | None = None
+    log_name = "process.log"
+    ready_line: str | None = None       # wait for this line on entering
+
+    def __enter__(self):
+        self._process = _Process(self.argv, cwd=self.workdir, env=self.env, log_path=self.workdir / self.log_name)
+        if self.ready_line:
+            self._process.wait_for_line(self.ready_line, 120)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if getattr(self, "_process", None):
+            self._process.stop()
+
+    @property
+    def output(self) -> list[str]:
+        return list(self._process.lines) if getattr(self, "_process", None) else []
+
+
+class SimDaemon(_Managed):
+    """`sitl run` as a subprocess (one vehicle instance); its log and truth log in log_dir."""
+
+    log_name = "daemon.log"
+    ready_line = "listening on"
 
     def __init__(self, airframe: str, autopilot: str = "px4", instance: int = 0, log_dir: Path | None = None,
                  params: dict[str, float] | None = None, scenario: Path | None = None, extra_args=()):
@@ -97,23 +124,14 @@ class SimDaemon:
         if scenario:
             argv += ["--scenario", scenario]
         self.argv = argv + list(extra_args)
-        self._process: _Process | None = None
+        self.workdir = self.log_dir
+        self.env = dict(os.environ, PYTHONPATH=str(PROJECT))
         self._monitor: TruthMonitor | None = None
-
-    def __enter__(self) -> "SimDaemon":
-        self._process = _Process(self.argv, cwd=PROJECT, log_path=self.log_dir / "daemon.log")
-        self._process.wait_for_line("listening on", 120)
-        return self
 
     def __exit__(self, *exc) -> None:
         if self._monitor:
             self._monitor.close()
-        if self._process:
-            self._process.stop()
-
-    @property
-    def output(self) -> list[str]:
-        return list(self._process.lines) if self._process else []
+        super().__exit__(*exc)
 
     def monitor(self) -> "TruthMonitor":
         if self._monitor is None:
@@ -182,8 +200,10 @@ class TruthMonitor:
         self.conn.close()
 
 
-class ArduCopterSitl:
+class ArduCopterSitl(_Managed):
     """An ArduCopter SITL binary, started with `--model JSON` and this project's parameter file."""
+
+    log_name = "arducopter.log"
 
     def __init__(self, binary: str | Path, airframe: str, instance: int = 0, home=ARDUPILOT_HOME,
                  defaults_dir: Path | None = None, speedup: float = 1.0, workdir: Path | None = None):
@@ -201,31 +221,21 @@ class ArduCopterSitl:
                      "--home", ",".join(str(h) for h in home),
                      "--defaults", f"{defaults_dir / 'copter.parm'},{params}",
                      "--serial0", f"udpclient:127.0.0.1:{self.gcs_port}"]
-        self._process: _Process | None = None
 
     @property
     def gcs_url(self) -> str:
         return f"udpin:127.0.0.1:{self.gcs_port}"
 
-    def __enter__(self) -> "ArduCopterSitl":
-        self._process = _Process(self.argv, cwd=self.workdir, log_path=self.workdir / "arducopter.log")
-        return self
 
-    def __exit__(self, *exc) -> None:
-        if self._process:
-            self._process.stop()
-
-    @property
-    def output(self) -> list[str]:
-        return list(self._process.lines) if self._process else []
-
-
-class Px4Sitl:
+class Px4Sitl(_Managed):
     """A PX4 SITL build (px4_sitl_default) started with one of this project's PX4 airframes.
 
     The airframe file (`px4/airframes/<number>_<name>`, written by `sitl px4-airframe --write`) is
     copied into the build's ROMFS and selected with PX4_SYS_AUTOSTART; PX4 connects to the daemon on
     TCP 4560 + N and sends its ground-station stream to UDP 14550 from 18570 + N."""
+
+    log_name = "px4.log"
+    gcs_url = "udpin:127.0.0.1:14550"
 
     def __init__(self, build_dir: str | Path, airframe: str, instance: int = 0, workdir: Path | None = None,
                  env: dict[str, str] | None = None):
@@ -244,21 +254,6 @@ class Px4Sitl:
         self.env = dict(os.environ, PX4_SYS_AUTOSTART=self.autostart, **(env or {}))
         self.env.pop("PX4_SIM_MODEL", None)
         self.argv = [self.build_dir / "bin" / "px4", "-d", "-i", instance, "-w", self.workdir, self.build_dir / "etc"]
-        self._process: _Process | None = None
-
-    gcs_url = "udpin:127.0.0.1:14550"
-
-    def __enter__(self) -> "Px4Sitl":
-        self._process = _Process(self.argv, cwd=self.workdir, env=self.env, log_path=self.workdir / "px4.log")
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._process:
-            self._process.stop()
-
-    @property
-    def output(self) -> list[str]:
-        return list(self._process.lines) if self._process else []
 
 
 @dataclass

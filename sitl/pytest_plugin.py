@@ -38,23 +38,21 @@ def sim_daemon(tmp_path):
     return make
 
 
+def _factory(cls, build: Path, tmp_path: Path):
+    def make(airframe: str, **kw):
+        kw.setdefault("workdir", tmp_path / f"{cls.__name__}-{airframe}")
+        return cls(build, airframe, **kw)
+    return make
+
+
 @pytest.fixture
 def arducopter(tmp_path):
     """Factory: arducopter(airframe, instance=0, speedup=1) -> ArduCopterSitl (a context)."""
-    binary = _needs("SITL_ARDUCOPTER", "an ArduCopter SITL binary (build/sitl/bin/arducopter)")
-
-    def make(airframe: str, **kw) -> ArduCopterSitl:
-        kw.setdefault("workdir", tmp_path / f"arducopter-{airframe}")
-        return ArduCopterSitl(binary, airframe, **kw)
-    return make
+    return _factory(ArduCopterSitl, _needs("SITL_ARDUCOPTER", "an ArduCopter SITL binary (build/sitl/bin/arducopter)"),
+                    tmp_path)
 
 
 @pytest.fixture
 def px4(tmp_path):
     """Factory: px4(airframe, instance=0) -> Px4Sitl (a context)."""
-    build = _needs("SITL_PX4_BUILD", "a PX4 build/px4_sitl_default folder")
-
-    def make(airframe: str, **kw) -> Px4Sitl:
-        kw.setdefault("workdir", tmp_path / f"px4-{airframe}")
-        return Px4Sitl(build, airframe, **kw)
-    return make
+    return _factory(Px4Sitl, _needs("SITL_PX4_BUILD", "a PX4 build/px4_sitl_default folder"), tmp_path)

@@ -21,21 +21,20 @@ def check(report):
     assert report.landing_error_m < 3.0
 
 
-@pytest.mark.parametrize("airframe", ["tricopter", "quad_x", "hexa_x"])
-def test_arducopter_flies_the_standard_flight(sim_daemon, arducopter, airframe):
-    with sim_daemon(airframe, autopilot="ardupilot") as sim, arducopter(airframe) as copter:
-        ap = AutopilotClient(copter.gcs_url)
-        try:
-            check(fly_standard_flight(ap, sim.monitor()))
-        finally:
-            ap.close()
-
-
-@pytest.mark.parametrize("airframe", ["quad_x", "hexa_x", "tricopter"])
-def test_px4_flies_the_standard_flight(sim_daemon, px4, airframe):
-    with sim_daemon(airframe, autopilot="px4") as sim, px4(airframe) as autopilot:
+def fly(sim_daemon, start_autopilot, stack, airframe):
+    with sim_daemon(airframe, autopilot=stack) as sim, start_autopilot(airframe) as autopilot:
         ap = AutopilotClient(autopilot.gcs_url)
         try:
             check(fly_standard_flight(ap, sim.monitor()))
         finally:
             ap.close()
+
+
+@pytest.mark.parametrize("airframe", ["tricopter", "quad_x", "hexa_x"])
+def test_arducopter_flies_the_standard_flight(sim_daemon, arducopter, airframe):
+    fly(sim_daemon, arducopter, "ardupilot", airframe)
+
+
+@pytest.mark.parametrize("airframe", ["quad_x", "hexa_x", "tricopter"])
+def test_px4_flies_the_standard_flight(sim_daemon, px4, airframe):
+    fly(sim_daemon, px4, "px4", airframe)
