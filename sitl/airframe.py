@@ -143,6 +143,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "pole_count": Key("int", low=2, high=100, doc="P of seed 1 eq. 30-31 (magnet poles, even)"),
         "viscous_damping_n_m_s_rad": Key("float", low=0.0, high=1.0, doc="B of seed 1 eq. 25"),
         "friction_torque_n_m": Key("float", low=0.0, high=10.0, doc="Coulomb friction / no-load loss torque"),
+        "pwm_ripple_resistance_ohm": Key("float", required=False, low=0.0, high=1000.0, default=0.0,
+                                         doc="effective phase-to-phase resistance the PWM ripple current "
+                                             "sees (copper AC and iron losses; bldc_motor.pwm_ripple_loss)"),
         "source": Key("str", required=False, default="", doc="where the numbers come from"),
     },
     # ESC (esc.py): throttle to duty; all keys have defaults (an ideal, linear ESC)
@@ -161,6 +164,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                   doc="commutation advance, electrical degrees (switching level only)"),
         "quiescent_current_a": Key("float", required=False, low=0.0, high=5.0, default=0.0,
                                    doc="DC current the ESC draws for itself (MCU, gate drivers, switching)"),
+        "pwm_frequency_hz": Key("float", required=False, low=1000.0, high=200000.0, default=24000.0,
+                                doc="PWM frequency (sets the ripple current of the PWM ripple loss)"),
         "source": Key("str", required=False, default=""),
     },
     # Li-Po battery, seed 1 eq. 38-43 (battery.py)

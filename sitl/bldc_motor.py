@@ -90,6 +90,27 @@ def mean_current(i0, u, r, a, tau, h):
     return i_inf + (i0 - i_inf) * tau * (1.0 - a) / h
 
 
+def ripple_coefficient(ripple_resistance_ohm: float, inductance_h: float, pwm_frequency_hz: float) -> float:
+    """c of pwm_ripple_loss: R_r / (12 (L f_pwm)^2), with R_r and L phase to phase (see there)."""
+    return ripple_resistance_ohm / (12.0 * (inductance_h * pwm_frequency_hz) ** 2)
+
+
+@njit(cache=True, error_model="numpy")
+def pwm_ripple_loss(duty, v_dd, coef):
+    """Loss of the PWM ripple current in the windings, drawn from the bus (no mean torque), W.
+
+    Chopping at f_pwm, the conducting line (L phase to phase) sees V - e during the on-time and
+    -e in the off-time, so its current ripples by di_pp = V d (1 - d) / (L f_pwm) about the mean
+    the averaged model follows (triangular: rms di_pp / sqrt(12)). Its loss R_r di_rms^2 =
+    coef (V d (1 - d))^2, coef = ripple_coefficient(R_r, L, f_pwm); R_r is the effective
+    resistance at the PWM frequency (copper with skin and proximity effect, and the eddy-current
+    and hysteresis losses of the ripple flux in laminations and magnets referred to the winding),
+    well above the DC value, and fitted (tools/calibrate_thrust_stand.py). Not in seed 1.
+    """
+    ripple = v_dd * duty * (1.0 - duty)
+    return coef * ripple * ripple
+
+
 @njit(cache=True, error_model="numpy")
 def shaft_speed_step(w, m_e, load_coef, damping, friction, inertia, h):
     """Eq. 25 with M_L = I_P dw/dt + M_S: (I_s + I_P) dw/dt = M_e - B w - M_f - M_S, M_S = c w^2.

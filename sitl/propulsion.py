@@ -48,8 +48,8 @@ from numba import njit
 
 from . import battery
 from .battery import S_CHARGE, S_CURRENT, S_SOC, S_URC, S_VOLTAGE
-from .bldc_motor import (back_emf_shapes, back_emf_shapes_one, exponential_current, mean_current, shaft_speed_step, square_integral,
-                         torque)
+from .bldc_motor import (back_emf_shapes, back_emf_shapes_one, exponential_current, mean_current, pwm_ripple_loss,
+                         ripple_coefficient, shaft_speed_step, square_integral, torque)
 from .esc import CURVE_POINTS, duty_curve, duty_to_throttle, ramp, sector, throttle_to_duty
 from .inverter import ALL_KNOWN, NO_PATH, commutation, dc_current, leg_voltages
 
@@ -58,7 +58,7 @@ MECHANICAL, FIRST_ORDER, AVERAGED, SWITCHING = 0, 1, 2, 3
 
 # drive_params columns (one row per rotor)
 (FO_SLOPE, FO_OFFSET, FO_TAU, FO_EFF, R_PH, L_PH, KE, POLE_PAIRS, DAMPING, FRICTION, INERTIA, DEAD_BAND,
- SLEW, ADVANCE, H_SWITCH, H_AVG, QUIESCENT, OPEN_PHASE, DESYNC, CURVE) = range(20)
+ SLEW, ADVANCE, H_SWITCH, H_AVG, QUIESCENT, OPEN_PHASE, DESYNC, RIPPLE, CURVE) = range(21)
 DRIVE_PARAM_SIZE = CURVE + CURVE_POINTS   # CURVE ...: the ESC's duty curve (esc.py)
 # drive_state columns
 (W, IA, IB, IC, THETA, DUTY, E_COPPER, E_FRICTION, E_SHAFT, E_DC, E_ESC, SYNC_LOST, EST_THETA, EST_RATE,
@@ -135,6 +135,8 @@ def build_propulsion(airframe, fidelity: str | None = None) -> PropulsionModel:
         p[:, SLEW] = esc.get("duty_slew_per_s", 0.0)
         p[:, ADVANCE] = math.radians(esc.get("timing_advance_deg", 0.0))
         p[:, QUIESCENT] = esc.get("quiescent_current_a", 0.0)
+        p[:, RIPPLE] = ripple_coefficient(mot.get("pwm_ripple_resistance_ohm", 0.0), mot["phase_to_phase_inductance_h"],
+                                          esc.get("pwm_frequency_hz", 24000.0))
         p[:, H_SWITCH] = pro["electrical_substep_s"]
         p[:, H_AVG] = pro["averaged_substep_s"]
     bat = airframe.sections.get("battery")
@@ -240,7 +242,8 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
             low = 2.0 * e / v * (1.0 + 1e-9)
             duty[r] = brentq(excess, low, max(3.0, 2.0 * low), xtol=1e-12)
             i_t, sq, _ = sector_average(duty[r], v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 200)
-            total += (p[r, R_PH] * sq + 2.0 * e * i_t) / v + p[r, QUIESCENT]
+            total += (p[r, R_PH] * sq + 2.0 * e * i_t + pwm_ripple_loss(min(duty[r], 1.0), v, p[r, RIPPLE])) / v \
+                + p[r, QUIESCENT]
         v_new = e_oc - rs * total
         if v_new <= 0.0:
             raise ValueError(f"the battery cannot deliver {total:.0f} A (E = {e_oc:.2f} V, R_S = {rs:.4f} ohm)")
@@ -494,6 +497,9 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
         i_t = u / (2.0 * r_ph)
         sq = 2.0 * i_t * i_t
     copper = r_ph * sq
+    if on:
+        # the ripple flows while the line conducts: with an open phase in two sectors of six
+        copper += pwm_ripple_loss(duty, v_dd, p[RIPPLE]) * (1.0 / 3.0 if cut else 1.0)
     # the DC current from the power balance over a sector (the winding energy is periodic)
     i_dc = (copper + 2.0 * e * i_t) / v_dd if v_dd > 0.0 else 0.0
     return i_t, i_dc, copper, peak
@@ -709,6 +715,10 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
                 if j != ends:
                     i1[j] = 0.0 if cut >= 0 else i1[j] - 0.5 * s   # with a cut phase no path is left
         i_dc = dc_current(up, i_avg)
+        if on and mode != NO_PATH:
+            ripple = pwm_ripple_loss(duty, v_dd, p[RIPPLE])
+            i_dc += ripple / v_dd
+            ds[E_COPPER] += ripple * h
         charge += i_dc * h
         w1, m_fric, m_aero = shaft_speed_step(w, torque(p[KE], f, i_avg), load_coef, p[DAMPING], p[FRICTION],
                                               p[INERTIA], h)

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import propulsion
 from .atmosphere import STANDARD_GRAVITY_M_S2, isa
+from .bldc_motor import pwm_ripple_loss
 from .propeller import build_propeller, thrust_torque
 
 STEP_S = 0.002
@@ -110,7 +111,7 @@ def _steady_point(model, prop, rotor: int, throttle: float, rho: float) -> dict:
 def steady_motor(params_row, duty: float, voltage_v: float, load_torque) -> tuple[float, float, float]:
     """Steady state of one motor (the averaged level's sector model, periodic state converged)
     at a fixed duty and bus voltage: (w rad/s, DC current A including the ESC's quiescent
-    draw, copper loss W).
+    draw, copper loss W including the PWM ripple loss).
 
     load_torque(w) is the shaft load besides the motor's own friction (the propeller's M_S).
     Solves 2 k_e i_T(w) = M_f + B w + load_torque(w) for w by bracketing; 0 if it cannot start.
@@ -130,7 +131,7 @@ def steady_motor(params_row, duty: float, voltage_v: float, load_torque) -> tupl
     w = brentq(excess, 1e-6 * w_hi, w_hi, xtol=1e-10, rtol=1e-12)
     i_t, sq = _sector_current(p, duty, voltage_v, w)
     e = p[propulsion.KE] * w
-    copper = p[propulsion.R_PH] * sq
+    copper = p[propulsion.R_PH] * sq + pwm_ripple_loss(min(duty, 1.0), voltage_v, p[propulsion.RIPPLE])
     return w, (copper + 2.0 * e * i_t) / voltage_v + p[propulsion.QUIESCENT], copper
 
 

@@ -1,4 +1,5 @@
-"""The calibration of the 5-inch drive on a1_11.csv: re-runnable, shipped as airframe data, robust."""
+"""The calibration of the 5-inch drive on a1_11.csv and a1_7.csv: re-runnable, shipped as airframe data,
+robust, and checked on the same motor's 2S sweeps with other propellers."""
 import sys
 from pathlib import Path
 
@@ -25,22 +26,51 @@ def test_only_the_current_limited_rows_are_dropped(result):
 
 
 def test_residuals_at_every_point(result):
+    """Both voltages with one set of parameters (an 11 V-only fit reaches 0.8 % / 1.6 % there, and
+    misses the 2S current by up to 34 %)."""
+    assert len(result["points_2s"]) == 10
+    for p in result["points"] + result["points_2s"]:
+        assert abs(p["rpm_error_pct"]) < 5.0
+        assert abs(p["current_error_pct"]) < 7.0
     for p in result["points"]:
-        assert abs(p["rpm_error_pct"]) < 2.0
-        assert abs(p["current_error_pct"]) < 3.0
-        assert abs(p["thrust_error_pct"]) < 4.0
-    assert result["rms_residual_pct"] < 1.0
+        assert abs(p["thrust_error_pct"]) < 10.0
+    assert result["rms_residual_pct"] < 3.0
+
+
+def test_held_out_2s_sweeps_of_other_propellers(result):
+    """The same motor and ESC with propellers 2 and 6: their C_P fitted on their 11 V sweep, their
+    2S sweep (in no fit) predicted. The ripple loss is what carries the current across voltages:
+    the same joint fit without it predicts those 2S currents worse."""
+    cross = cal.cross_check(result)
+    assert cross["a2"]["check_max_rpm_pct"] < 5.0 and cross["a2"]["check_max_current_pct"] < 5.0
+    assert cross["a6"]["check_max_rpm_pct"] < 7.0 and cross["a6"]["check_max_current_pct"] < 12.0
+    study = cal.voltage_loss_study()
+    ripple = study["forms"]["pwm_ripple"]["joint_a1"]["cross_check"]
+    none = study["forms"]["none"]["joint_a1"]["cross_check"]
+    for k in ("a2", "a6"):
+        assert ripple[k]["check_rms_current_pct"] < 0.7 * none[k]["check_rms_current_pct"]
+    # the study's ripple term is the model's, c = R_r / (12 (L f)^2): the same value within its
+    # standard error (the fits stop at different points of a shallow valley)
+    c = study["forms"]["pwm_ripple"]["joint_a1"]["coefficient"]
+    r_r = c * 12 * (result["inductance_h"] * result["pwm_frequency_hz"]) ** 2
+    name = "pwm_ripple_resistance_ohm"
+    assert abs(r_r - result["params"][name]) < result["std_error"][name]
 
 
 def test_physical_parameters_not_a_curve(result):
     p = result["params"]
     assert result["k_e"] == pytest.approx(60 / (2 * np.pi * 2600) / 2)      # the nameplate KV
     assert 0.03 <= p["phase_to_phase_resistance_ohm"] <= 0.15
-    # no-load current at 11 V: data sheets of 2205 motors give 1-2 A; the lumped loss here also
-    # carries the ESC's switching and conduction losses (not modelled apart), so it comes out higher
+    # no-load current at 11 V: data sheets of 2205 motors give 1-2 A; the lumped mechanical loss here
+    # (B at its bound: the data's w^2 losses are split between B and C_P only loosely) is above that
     w0 = 11.0 * 2600 * np.pi / 30
     no_load_a = (p["friction_torque_n_m"] + p["viscous_damping_n_m_s_rad"] * w0) / (2 * result["k_e"])
-    assert 1.0 < no_load_a < 5.0
+    assert 1.0 < no_load_a < 6.0
+    # the ripple sees far more than the DC winding resistance (iron and AC copper losses at f_pwm)
+    assert p["pwm_ripple_resistance_ohm"] > 3 * p["phase_to_phase_resistance_ohm"]
+    # the static figure of merit C_T^1.5 / (sqrt 2 C_P) of a 5-inch propeller: 0.4-0.7
+    cp = p["power_coefficient"] + p["power_coefficient_per_krpm"] * 12.0
+    assert 0.4 < result["thrust_coefficient"][2] ** 1.5 / (np.sqrt(2) * cp) < 0.7
     assert np.all(np.diff(result["duty_curve"]) >= 0) and result["duty_curve"][0] > 0
 
 
@@ -61,7 +91,7 @@ def test_fit_is_insensitive_to_what_the_data_cannot_give():
     """R and L are taken, not fitted: other plausible values leave the residuals where they are."""
     for kwargs in ({"fixed": {"phase_to_phase_resistance_ohm": 0.05}},
                    {"fixed": {"phase_to_phase_resistance_ohm": 0.10}}, {"inductance_h": 24e-6}):
-        assert cal.calibrate(**kwargs)["rms_residual_pct"] < 1.0
+        assert cal.calibrate(**kwargs)["rms_residual_pct"] < 3.5
 
 
 def test_other_packs_are_plausible(result):
@@ -70,3 +100,23 @@ def test_other_packs_are_plausible(result):
         assert by[(7.4, t)]["rpm"] < by[(11.1, t)]["rpm"] < by[(14.8, t)]["rpm"]
     assert 20.0 < by[(14.8, 1.0)]["current_a"] < 40.0        # a 2205 on 4S with a 5-inch prop
     assert by[(7.4, 1.0)]["current_a"] < by[(11.1, 1.0)]["current_a"]
+
+
+def test_voltage_loss_study_states_the_evidence():
+    """The held-out 2S sweep: at equal rpm and thrust the 11 V sweep draws more power, the more the
+    faster; each candidate loss term is fitted on one sweep and checked on the other, per point."""
+    study = cal.voltage_loss_study()
+    dp = [q["difference_w"] for q in study["matched_power_difference"]]
+    assert len(dp) == 6 and all(d > 0 for d in dp) and np.all(np.diff(dp[1:]) > 0)
+    top = study["matched_power_difference"][-1]
+    assert top["thrust_hi_n"] == pytest.approx(top["thrust_lo_n"], rel=0.02)       # equal shaft power
+    assert top["difference_w"] > 0.15 * top["power_hi_w"]
+    assert set(study["forms"]) == {"none", *cal.LOSS_FORMS}
+    for name, entry in study["forms"].items():
+        for tag, n_check in (("fit_11V_check_2S", 10), ("fit_2S_check_11V", 9)):
+            r = entry[tag]
+            assert len(r["check_rpm_pct"]) == len(r["check_current_pct"]) == n_check
+            # no candidate carries over within the thrust-stand tolerance (docs/electrical.md section 6)
+            assert r["check_max_current_pct"] > 10.0 or r["check_max_rpm_pct"] > 5.0, (name, tag)
+    # the 11 V sweep alone rejects the ripple term (its coefficient goes to its bound, zero)
+    assert study["forms"]["pwm_ripple"]["fit_11V_check_2S"]["coefficient"] < 1e-3

@@ -33,26 +33,21 @@ def test_stand_reproduces_a1_11(measured, fidelity):
         assert sim["voltage_v"] == pytest.approx(r["voltage_v"], rel=1e-6)
 
 
-# Held-out check at another voltage: the same motor and propeller (a1) at about 7.3 V (2S), from the
-# same public repository (StrawsonDesign/motor_propeller_testing, modifieddata/a1_7.csv, MIT
-# licence; not in ../shared/data): ESC us, thrust gf, bus V, DC A, rpm. Not used by the calibration.
-# At 1050 us the ESC did not start the motor (0 rpm), so that row is left out.
-A1_7 = [(1145, 14.635, 7.3779, 0.7086, 3853), (1240, 29.266, 7.3651, 1.1432, 5196),
-        (1335, 47.112, 7.3485, 1.7398, 6490), (1430, 67.387, 7.3347, 2.3592, 7625),
-        (1525, 91.812, 7.3228, 3.0982, 8860), (1620, 125.261, 7.3013, 4.0134, 10208),
-        (1715, 165.960, 7.2622, 5.0736, 11674), (1810, 207.923, 7.2210, 6.1011, 12948),
-        (1905, 250.308, 7.1813, 7.3516, 14097), (2000, 287.898, 7.1426, 8.7344, 15065)]
+# The same motor and propeller at about 7.3 V (2S), embedded in the calibration tool (A1_7:
+# StrawsonDesign/motor_propeller_testing, modifieddata/a1_7.csv, MIT licence; not in ../shared/data).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from calibrate_thrust_stand import A1_7  # noqa: E402
 
 
-def test_calibration_carries_over_to_2s_in_speed():
-    """Calibrated at 11 V, predicted at 7.3 V: the speed holds within 4 % at every point. The
-    current does not hold (up to +32 % at high throttle; docs/electrical.md section 6): the
-    measured sweeps take 21 % less electrical power at 7.2 V than at 11 V for the same rpm and
-    thrust, a voltage-dependent loss the PWM-averaged model does not have."""
+def test_stand_reproduces_a1_7():
+    """The 2S sweep of the same motor and propeller (fitted with a1_11: the voltage-dependent PWM
+    ripple loss is identified only across voltages; the held-out checks are other propellers',
+    tests/test_calibration.py): speed, current and thrust at every point."""
     a = load_airframe(resolve_airframe_path("quad_x_5inch"))
     for us, gf, volts, amps, rpm in A1_7:
         sim = run_thrust_stand(a, [(us - 1000) / 1000], voltage_v=volts, fidelity="averaged")[0]
         assert sim["rpm"] == pytest.approx(rpm, rel=0.05)
+        assert sim["current_a"] == pytest.approx(amps, rel=0.10)
         if gf > 20.0:       # above the load cell's noise floor
             assert sim["thrust_gf"] == pytest.approx(gf, rel=0.10)
 
