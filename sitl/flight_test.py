@@ -262,7 +262,9 @@ class FlightReport:
     mission_path_error_m: float         # largest truth distance from the commanded polyline
     estimate_path_error_m: float        # the same from the autopilot's own estimate
     landing_error_m: float              # horizontal distance of the touchdown from home
-    battery_v_autopilot: float
+    battery_v_autopilot: float          # what the autopilot reports (BATTERY_STATUS)
+    battery_v_plant: float              # the plant's battery after landing (monitoring BATTERY_STATUS)
+    battery_mah_plant: float
     statustext: list[str] = field(default_factory=list)
 
 
@@ -291,4 +293,8 @@ def fly_standard_flight(ap: AutopilotClient, monitor: TruthMonitor, altitude_m: 
     time.sleep(1.0)
     n, e, _ = monitor.position()
     voltage = ap.battery()[0] if "BATTERY_STATUS" in ap.last else math.nan
-    return FlightReport(hold, truth_path_error, estimate_error, math.hypot(n, e), voltage, list(ap.statustext))
+    plant = monitor.last.get("BATTERY_STATUS")
+    plant_v = plant.voltages[0] * 1e-3 if plant else math.nan
+    plant_mah = float(plant.current_consumed) if plant else math.nan
+    return FlightReport(hold, truth_path_error, estimate_error, math.hypot(n, e), voltage, plant_v, plant_mah,
+                        list(ap.statustext))

@@ -15,7 +15,7 @@ from sitl.flight_test import fly_standard_flight
 
 
 def check(report):
-    print(report)
+    print({k: v for k, v in vars(report).items() if k != "statustext"})
     assert report.hold_error_m < 1.5
     assert report.mission_path_error_m < 4.0
     assert report.landing_error_m < 3.0
