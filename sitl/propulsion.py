@@ -24,15 +24,23 @@ Levels (``LEVELS``), all sharing the propeller load and the battery (battery.py)
   the diodes of the open leg resolved (bldc_motor.py, inverter.py, esc.py). Sub-steps end exactly
   at every commutation and diode turn-off, and are at most ``electrical_substep_s`` while a
   commutation is in progress; between them the exact line solution runs to the next event. The
-  bus voltage is held over ``BUS_INTERVAL_S``. PWM is averaged over its period.
+  bus voltage is held over ``BUS_INTERVAL_S``. PWM is averaged over its period; its ripple
+  current enters as a loss drawn from the bus (bldc_motor.pwm_ripple_loss, also at ``averaged``).
+
+Drive faults (set_drive_fault; columns OPEN_PHASE, DESYNC of drive_params): one open phase
+(switching: the leg cut; averaged: open_phase_average) and ESC desync (switching: the ESC
+commutates from a wrong angle estimate at a wrong rate; averaged: the slip-averaged equivalent in
+_averaged_drive; first_order: no drive torque). Derivations and figures: docs/electrical.md section 8.
 
 The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2, frozen over dt.
 
 Arrays shared with the kernel:
 - drive_state[n_rotors, DRIVE_STATE_SIZE]: column W the rotor speed (rad/s, >= 0), then the phase
   currents (A; the averaged level keeps its mean torque current in IA and its periodic sector
-  state in IC), electrical angle, ESC duty, and energy meters (J): copper loss, friction, shaft
-  (aerodynamic) work, energy drawn by the ESC, of which its own quiescent draw (E_ESC).
+  state in IC), electrical angle, ESC duty, and energy meters (J): copper loss (with the PWM
+  ripple loss), friction, shaft (aerodynamic) work, energy drawn by the ESC, of which its own
+  quiescent draw (E_ESC); then the ESC's sync state (SYNC_LOST 0/1, its angle estimate EST_THETA
+  and commutation rate EST_RATE while desynchronised).
 - battery_state[BATTERY_STATE_SIZE]: see battery.py.
 - out[2 n_rotors + 4]: out[:n] mean rotor acceleration (rad/s^2); out[n] battery terminal voltage
   (V); out[n + 1] battery current (A); out[n + 2] SOC; out[n + 3] consumed charge (mAh);
@@ -467,7 +475,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
         x_line = 2.0 * p[L_PH] * p[POLE_PAIRS] * w
         brake = share * 20.0 / 9.0 * e * e * r_line / (r_line * r_line + x_line * x_line) if on else 0.0
         i_t = -brake / (2.0 * e) if e > 0.0 else 0.0
-        if not on:
+        if not on or duty <= 0.0:
             applied = 0.0
         elif est_rate > 0.0:
             applied = r_ph * sector_average(duty, v_dd, 0.0, r_ph, p[L_PH], math.pi / (3.0 * est_rate), 0.0, 50)[1]
