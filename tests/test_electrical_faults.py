@@ -178,3 +178,20 @@ def test_dead_cell_takes_its_resistance_with_it(five_inch):
     assert bp[B_TAU] == pytest.approx(tau)
     table.set("SIM_BATT_RES", 2.0)
     assert bp[B_RS] == pytest.approx(2 * rs * (cells - 1) / cells) and bp[B_TAU] == pytest.approx(2 * tau)
+
+
+def test_open_phase_motor_starts_only_from_the_sectors_that_do_not_need_it(five_inch):
+    """From rest the ESC drives the pair of the rotor's sector: with phase a open, only sectors 0 and 3
+    (a undriven, Table 1) have a current path; from the four others the motor does not start."""
+    model, _ = _stand(five_inch, "switching")
+    for sector_index in range(6):
+        p = model.drive_params[:1].copy()
+        p[0, P.OPEN_PHASE] = 1
+        ds, bs = P.initial_drive_state(model)[:1], P.initial_battery_state(model)
+        ds[0, P.THETA] = math.radians(60.0 * sector_index + 30.0)
+        w, i = _run(model, p, ds, bs, 0.3, 0.002, throttle=0.3)
+        if sector_index in (0, 3):
+            assert w[-1] * 30 / math.pi > 4000.0
+        else:
+            assert w[-1] == 0.0 and np.all(ds[0, P.IA:P.IC + 1] == 0.0)
+            assert i[-1] == pytest.approx(p[0, P.QUIESCENT])        # only the ESC's own draw
