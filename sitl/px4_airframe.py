@@ -21,6 +21,10 @@ What it writes (PX4 v1.16 parameter names, autopilot-protocols.md §1.7, §3.3; 
   The servo is on output ``servo_channels[j] + 1`` (``PWM_MAIN_FUNCn = 201 + j``).
 - ``THR_MDL_FAC 1`` (thrust ~ u^2, which the propeller gives) and ``MPC_THR_HOVER`` = hover thrust /
   full thrust, so PX4's hover estimate starts where the plant hovers.
+- Yaw by tilt: ``MC_YAWRATE_P 0.3``, ``MC_YAWRATE_I 0.5``. Measured with PX4 v1.16 SITL and this
+  daemon: with the defaults (0.2, 0.1) the unbalanced shaft torques of the three rotors yawed the
+  tricopter 52 degrees during take-off before the tilt integrator caught up; with these, 15 degrees,
+  and the commanded headings were then held within 1 degree.
 - PX4's own battery simulator stays on (``SIM_BAT_ENABLE``): PX4 ignores battery data on the
   simulator link (§1.3); the plant's battery reaches PX4 only with ``sitl run --px4-battery-port``
   (``mavlink_bridge.px4.BatteryReporter``, docs/px4.md), which needs ``SIM_BAT_ENABLE 0``.
@@ -122,5 +126,8 @@ def generate(airframe: Airframe) -> str:
     for j, ch in enumerate(px4["servo_channels"]):
         lines.append(f"param set-default PWM_MAIN_FUNC{ch + 1} {201 + j}")
     hover = float(np.mean(trim.thrusts_n)) / full
-    lines += ["", "param set-default THR_MDL_FAC 1.0", f"param set-default MPC_THR_HOVER {hover:.3f}", ""]
+    lines += ["", "param set-default THR_MDL_FAC 1.0", f"param set-default MPC_THR_HOVER {hover:.3f}"]
+    if tilted:
+        lines += ["param set-default MC_YAWRATE_P 0.3", "param set-default MC_YAWRATE_I 0.5"]
+    lines.append("")
     return "\n".join(lines)
