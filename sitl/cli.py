@@ -125,7 +125,7 @@ def add_bench(sub) -> None:
 def cmd_ardupilot_params(args) -> int:
     """Generate ArduPilot parameter files from the airframes (sitl/ardupilot_params.py)."""
     from .airframe import shipped_airframes
-    from .ardupilot_params import format_parm, generate_params, parm_path, read_parm
+    from .ardupilot_params import format_parm, generate_params, parm_path, read_parm, stale_params
     names = args.airframe or [p.stem for p in shipped_airframes()]
     status = 0
     for name in names:
@@ -138,10 +138,7 @@ def cmd_ardupilot_params(args) -> int:
             continue
         path = parm_path(a)
         if args.check:
-            old = read_parm(path.read_text()) if path.exists() else {}
-            new = read_parm(text)
-            diff = sorted(k for k in old.keys() | new.keys()
-                          if k not in old or k not in new or abs(old[k] - new[k]) > 1e-3 * max(1.0, abs(new[k])))
+            diff = stale_params(read_parm(path.read_text()) if path.exists() else {}, read_parm(text))
             if diff:
                 print(f"{path}: out of date ({', '.join(diff)}); run `sitl ardupilot-params --write`", file=sys.stderr)
                 status = 1
