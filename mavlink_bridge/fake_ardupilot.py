@@ -354,3 +354,30 @@ class FakeArduPilot:
             self.record.position.append(fields["position"])
             self.record.pwm.append(tuple(pwm))
         return self.record
+
+    def serve(self, gcs, timeout_s: float = 600.0, stop=None) -> FlightRecord:
+        """Fly what a ground station commands through ``gcs`` (a FakeCopterGcs: arm, GUIDED take-off
+        and go-to, AUTO missions, LAND) until ``stop`` is set, it has landed after a flight, or
+        timeout_s of sim time."""
+        dt_loop = self.loop_divider / self.frame_rate_hz
+        fields, pwm, k, flown = None, [1000] * self.channels, 0, False
+        while not (stop is not None and stop.is_set()):
+            t = fields["timestamp"] if fields else 0.0
+            if t > timeout_s:
+                raise TimeoutError(f"still serving after {timeout_s} s of sim time")
+            if k % self.loop_divider == 0 and fields is not None:
+                target = gcs.update(fields, t, dt_loop)
+                flown = flown or target is not None
+                if target is None:
+                    pwm = self.outputs(fields, t, None, dt_loop)
+                    if flown and stop is None:
+                        break
+                else:
+                    self.hold_xy, z_target = target
+                    pwm = self.outputs(fields, t, z_target, dt_loop)
+            fields = self.exchange(pwm)
+            k += 1
+            self.record.time_s.append(fields["timestamp"])
+            self.record.position.append(fields["position"])
+            self.record.pwm.append(tuple(pwm))
+        return self.record
