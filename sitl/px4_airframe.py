@@ -27,7 +27,8 @@ What it writes (PX4 v1.16 parameter names, autopilot-protocols.md §1.7, §3.3; 
   and the commanded headings were then held within 1 degree.
 - PX4's own battery simulator stays on (``SIM_BAT_ENABLE``): PX4 ignores battery data on the
   simulator link (§1.3); the plant's battery reaches PX4 only with ``sitl run --px4-battery-port``
-  (``mavlink_bridge.px4.BatteryReporter``, docs/px4.md), which needs ``SIM_BAT_ENABLE 0``.
+  (``mavlink_bridge.px4.BatteryReporter``, docs/px4.md), which needs ``SIM_BAT_ENABLE 0`` and, for
+  PX4 v1.16, ``COM_FLTT_LOW_ACT 1``.
 """
 from __future__ import annotations
 
