@@ -249,7 +249,11 @@ def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
                              "--instance", str(instance)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
-        line = proc.stdout.readline()
+        line = ""
+        deadline = time.monotonic() + 120.0
+        while "listening on" not in line and time.monotonic() < deadline and proc.poll() is None:
+            if select.select([proc.stdout], [], [], 1.0)[0]:
+                line += proc.stdout.readline()
         assert f"listening on tcp://127.0.0.1:{4560 + instance}" in line, line
         airframe = load_airframe(resolve_airframe_path("quad_x"))
         flight = FakePx4(airframe, hover_mission(2.0, 1.0), port=4560 + instance).run(240.0)
