@@ -246,30 +246,31 @@ def test_udp_mode_px4_listens_and_we_send_first():
 def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
     instance = 40 + os.getpid() % 50
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--fast",
-                             "--instance", str(instance)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
-        line = ""
-        deadline = time.monotonic() + 120.0
-        while "listening on" not in line and time.monotonic() < deadline and proc.poll() is None:
+                             "--instance", str(instance), "--monitor-port", "0", "--no-log"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    out = b""
+
+    def read_until(marker: bytes, timeout_s: float) -> None:
+        nonlocal out
+        deadline = time.monotonic() + timeout_s
+        while marker not in out and time.monotonic() < deadline and proc.poll() is None:
             if select.select([proc.stdout], [], [], 1.0)[0]:
-                line += proc.stdout.readline()
-        assert f"listening on tcp://127.0.0.1:{4560 + instance}" in line, line
+                out += os.read(proc.stdout.fileno(), 65536)      # unbuffered: nothing is left behind
+
+    try:
+        read_until(b"listening on", 120.0)
+        assert f"listening on tcp://127.0.0.1:{4560 + instance}".encode() in out, out
         airframe = load_airframe(resolve_airframe_path("quad_x"))
         flight = FakePx4(airframe, hover_mission(2.0, 1.0), port=4560 + instance).run(240.0)
         assert flight.completed and flight.max_altitude_m == pytest.approx(2.0, abs=0.4)
-        seen = ""
-        deadline = time.monotonic() + 20.0
-        while "PX4 gone" not in seen and time.monotonic() < deadline:   # it noticed the fake PX4 leave
-            if select.select([proc.stdout], [], [], 1.0)[0]:
-                seen += proc.stdout.readline()
+        read_until(b"waiting for the next PX4", 20.0)                  # it noticed the fake PX4 leave
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=20)
-    out = line + seen + out
-    assert proc.returncode == 0, out
-    assert "PX4 connected" in out and "waiting for the next PX4" in out
-    assert out.count("listening on") == 1
+        rest, _ = proc.communicate(timeout=20)
+    text = (out + rest).decode()
+    assert proc.returncode == 0, text
+    assert "PX4 connected" in text and "first HIL_ACTUATOR_CONTROLS" in text and "waiting for the next PX4" in text
+    assert text.count("listening on") == 1
 
 
 @pytest.mark.parametrize("pause_s", [0.0, 1.5])
