@@ -240,7 +240,8 @@ def test_udp_mode_px4_listens_and_we_send_first():
         flight = FakePx4(link.airframe, hover_mission(2.0, 1.0), port=port, udp=True).run(240.0)
     assert flight.completed
     assert 1.8 < rest_height(truths) - min(t.position_ned_m[2] for t in truths) < 2.4
-    assert link.stats.sessions == 1 and link.stats.lockstep_timeouts == 0
+    # in UDP nothing says the fake PX4 has left: the wait for its answer after its last step may time out
+    assert link.stats.sessions == 1 and link.stats.lockstep_timeouts <= 2
 
 
 def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
