@@ -102,9 +102,16 @@ _HIL_ACTUATOR_CONTROLS = struct.Struct("<QQ16fB")        # time_usec, flags, con
 
 
 def pack_hil_sensor(enc: Encoder, time_usec: int, s: SensorSample) -> bytes:
-    """HIL_SENSOR (107) in PX4's units: m/s^2, rad/s, gauss, hPa, degC; fields_updated by group."""
-    fields = FIELDS_ACCEL | FIELDS_GYRO
-    mx = my = mz = 0.0
+    """HIL_SENSOR (107) in PX4's units: m/s^2, rad/s, gauss, hPa, degC; fields_updated by group
+    (a group that is off, sitl/sensors.py SensorFault, is left out of fields_updated and sent as 0)."""
+    fields = 0
+    ax = ay = az = gx = gy = gz = mx = my = mz = 0.0
+    if s.accel_frd_m_s2 is not None:
+        fields |= FIELDS_ACCEL
+        ax, ay, az = s.accel_frd_m_s2.tolist()
+    if s.gyro_frd_rad_s is not None:
+        fields |= FIELDS_GYRO
+        gx, gy, gz = s.gyro_frd_rad_s.tolist()
     if s.mag_frd_gauss is not None:
         fields |= FIELDS_MAG
         mx, my, mz = s.mag_frd_gauss.tolist()
@@ -112,8 +119,6 @@ def pack_hil_sensor(enc: Encoder, time_usec: int, s: SensorSample) -> bytes:
     if s.pressure_pa is not None:
         fields |= FIELDS_BARO
         p_hpa, alt, temp = s.pressure_pa / 100.0, s.pressure_altitude_m, s.temperature_c
-    ax, ay, az = s.accel_frd_m_s2.tolist()
-    gx, gy, gz = s.gyro_frd_rad_s.tolist()
     return enc.frame(mavlink.MAVLink_hil_sensor_message, _HIL_SENSOR.pack(
         time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0))
 
@@ -438,9 +443,10 @@ class Px4Link:
         sample = self.sensors.sample(truth)
         # The plant refuses a non-finite step (PlantDiverged); still, PX4 must never get a NaN:
         # one cheap test of what it integrates (specific force, rates, attitude) per step.
-        if not math.isfinite(sample.accel_frd_m_s2.sum() + sample.gyro_frd_rad_s.sum() + truth.quaternion_wxyz.sum()):
+        if not math.isfinite(truth.specific_force_frd_m_s2.sum() + truth.angular_velocity_frd_rad_s.sum()
+                             + truth.quaternion_wxyz.sum()):
             bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
-            raise ValueError(f"plant truth not finite at t = {truth.time_us} us: {bad or 'sensor noise'}")
+            raise ValueError(f"plant truth not finite at t = {truth.time_us} us: {bad}")
         out = [pack_hil_sensor(self._enc, t, sample)]
         self.stats.sensor_messages += 1
         if sample.gps is not None:

@@ -33,7 +33,7 @@ import datetime as _dt
 import math
 import os
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -250,16 +250,37 @@ class GpsFix:
 
 @dataclass
 class SensorSample:
-    """What the sensors read after one step; ``None`` for a sensor that has no new sample."""
+    """What the sensors read after one step; ``None`` for a sensor that has no new sample (or is off)."""
 
     time_us: int
-    accel_frd_m_s2: np.ndarray
-    gyro_frd_rad_s: np.ndarray
+    accel_frd_m_s2: np.ndarray | None
+    gyro_frd_rad_s: np.ndarray | None
     mag_frd_gauss: np.ndarray | None = None
     pressure_pa: float | None = None
     temperature_c: float | None = None
     pressure_altitude_m: float | None = None
     gps: GpsFix | None = None
+
+
+@dataclass
+class SensorFault:
+    """One sensor's fault: ``off`` (no samples at all), ``stuck`` (repeats its last sample), a ``bias``
+    added to every axis (m/s^2, rad/s, gauss, Pa; GPS: metres on north, east and down) and a
+    ``noise_scale`` on its noise. The defaults are a healthy sensor."""
+
+    off: bool = False
+    stuck: bool = False
+    bias: float = 0.0
+    noise_scale: float = 1.0
+
+
+@dataclass
+class SensorFaults:
+    accel: SensorFault = field(default_factory=SensorFault)
+    gyro: SensorFault = field(default_factory=SensorFault)
+    mag: SensorFault = field(default_factory=SensorFault)
+    baro: SensorFault = field(default_factory=SensorFault)
+    gps: SensorFault = field(default_factory=SensorFault)      # off = GPS loss (no fix)
 
 
 @dataclass
@@ -291,6 +312,8 @@ class SensorSuite:
         if year is None:
             year = decimal_year(_dt.datetime.now(_dt.timezone.utc))
         self.field_ned_gauss = wmm_field_ned_gauss(home, year)
+        self.faults = SensorFaults()          # kept across reset(): a fault is the user's setting
+        self._held: dict[str, object] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -316,26 +339,42 @@ class SensorSuite:
         dt_s = (t - self._last_time_us) * 1e-6 if self._last_time_us is not None and t > self._last_time_us \
             else self.imu_interval_us * 1e-6
         self._last_time_us = t
-        accel = truth.specific_force_frd_m_s2 + self._accel.sample(dt_s)
-        gyro = truth.angular_velocity_frd_rad_s + self._gyro.sample(dt_s)
+        f = self.faults
+        accel = truth.specific_force_frd_m_s2 + f.accel.noise_scale * self._accel.sample(dt_s) + f.accel.bias
+        gyro = truth.angular_velocity_frd_rad_s + f.gyro.noise_scale * self._gyro.sample(dt_s) + f.gyro.bias
         if np.abs(accel).max() > ACCEL_RANGE_M_S2:
             accel = np.clip(accel, -ACCEL_RANGE_M_S2, ACCEL_RANGE_M_S2)
         if np.abs(gyro).max() > GYRO_RANGE_RAD_S:
             gyro = np.clip(gyro, -GYRO_RANGE_RAD_S, GYRO_RANGE_RAD_S)
-        out = SensorSample(t, accel, gyro)
+        out = SensorSample(t, self._faulted("accel", accel), self._faulted("gyro", gyro))
         if self._mag_due.take(t):
             r_bn = rotation_body_to_ned(truth.quaternion_wxyz)
-            out.mag_frd_gauss = r_bn.T @ self.field_ned_gauss + self._mag.sample(self.config.mag_interval_us * 1e-6)
+            noise = self._mag.sample(self.config.mag_interval_us * 1e-6)
+            out.mag_frd_gauss = self._faulted("mag", r_bn.T @ self.field_ned_gauss + f.mag.noise_scale * noise
+                                              + f.mag.bias)
         if self._baro_due.take(t):
             temperature_k, pressure_pa, _ = isa(truth.altitude_amsl_m)
-            p = pressure_pa + self.config.baro_noise_pa * self._baro_rng.standard_normal()
-            out.pressure_pa = p
-            out.temperature_c = temperature_k - 273.15
-            out.pressure_altitude_m = pressure_altitude_m(p)
+            p = self._faulted("baro", pressure_pa + f.baro.noise_scale * self.config.baro_noise_pa
+                              * self._baro_rng.standard_normal() + f.baro.bias)
+            if p is not None:
+                out.pressure_pa = p
+                out.temperature_c = temperature_k - 273.15
+                out.pressure_altitude_m = pressure_altitude_m(p)
         self._delay_line.append(truth)
         if self._gps_due.take(t):
-            out.gps = self._gps_fix(t)
+            fix = self._gps_fix(t)
+            out.gps = None if fix is None else self._faulted("gps", fix)
         return out
+
+    def _faulted(self, name: str, value):
+        """The sample as the faulty sensor gives it: None when off, its last sample when stuck."""
+        fault = getattr(self.faults, name)
+        if fault.off:
+            return None
+        if fault.stuck and name in self._held:
+            return self._held[name]
+        self._held[name] = value
+        return value
 
     def _gps_fix(self, t_us: int) -> GpsFix | None:
         """The truth of delay_us ago with its position error; None until the delay line has filled."""
@@ -350,14 +389,15 @@ class SensorSuite:
         dt = (old.time_us - self._gps_error_time_us) * 1e-6 if self._gps_error_time_us is not None else 0.0
         self._gps_error_time_us = old.time_us
         phi = math.exp(-dt / c.gps_correlation_time_s)
-        sig = np.array([c.gps_horizontal_sigma_m, c.gps_horizontal_sigma_m, c.gps_vertical_sigma_m])
+        sig = self.faults.gps.noise_scale * np.array([c.gps_horizontal_sigma_m, c.gps_horizontal_sigma_m,
+                                                      c.gps_vertical_sigma_m])
         if dt == 0.0:
             self._gps_error = sig * self._gps_rng.standard_normal(3)
         else:
             self._gps_error = phi * self._gps_error + sig * math.sqrt(1 - phi * phi) * self._gps_rng.standard_normal(3)
-        pos = old.position_ned_m + self._gps_error
+        pos = old.position_ned_m + self._gps_error + self.faults.gps.bias
         lat, lon = self.projection.reproject(float(pos[0]), float(pos[1]))
-        vel = old.velocity_ned_m_s + c.gps_velocity_sigma_m_s * self._gps_rng.standard_normal(3)
+        vel = old.velocity_ned_m_s + self.faults.gps.noise_scale * c.gps_velocity_sigma_m_s * self._gps_rng.standard_normal(3)
         return GpsFix(time_us=old.time_us, lat_deg=lat, lon_deg=lon, alt_m=self.home.alt_m - float(pos[2]),
                       velocity_ned_m_s=vel, eph_m=c.gps_horizontal_sigma_m, epv_m=c.gps_vertical_sigma_m,
                       satellites=c.gps_satellites)

@@ -325,10 +325,45 @@ def battery_fault_params(plant) -> list[Param]:
     ]
 
 
+SENSOR_PREFIX = {"accel": "SIM_ACC", "gyro": "SIM_GYR", "mag": "SIM_MAG", "baro": "SIM_BARO", "gps": "SIM_GPS"}
+SENSOR_BIAS = {"accel": (5.0, "m/s^2"), "gyro": (1.0, "rad/s"), "mag": (1.0, "gauss"), "baro": (2000.0, "Pa"),
+               "gps": (100.0, "m on each of north, east, down")}
+
+
+def sensor_fault_params(link) -> list[Param]:
+    """Per sensor (sitl/sensors.py SensorFault): off, stuck, bias, extra noise; SIM_GPS_OFF is GPS loss.
+    Only links that synthesise sensors have them (PX4's HIL_SENSOR; ArduPilot builds its own sensors
+    from the JSON state and has its own SIM_* sensor faults)."""
+    sensors = getattr(link, "sensors", None)
+    if sensors is None or not hasattr(sensors, "faults"):
+        return []
+    params = []
+    for name, prefix in SENSOR_PREFIX.items():
+        fault = getattr(sensors.faults, name)
+        limit, unit = SENSOR_BIAS[name]
+
+        def setter(attr, fault=fault, convert=float):
+            def apply(v):
+                setattr(fault, attr, convert(v))
+            return apply
+
+        params += [
+            Param(f"{prefix}_OFF", 0.0, 0.0, 1.0, f"{name}: 1 = no samples (GPS: loss of fix)",
+                  setter("off", convert=lambda v: bool(round(v))), integer=True),
+            Param(f"{prefix}_STUCK", 0.0, 0.0, 1.0, f"{name}: 1 = repeats its last sample",
+                  setter("stuck", convert=lambda v: bool(round(v))), integer=True),
+            Param(f"{prefix}_BIAS", 0.0, -limit, limit, f"{name}: bias added to every axis, {unit}", setter("bias")),
+            Param(f"{prefix}_NOISE", 1.0, 0.0, 100.0, f"{name}: scale of its noise (1 = as configured)",
+                  setter("noise_scale")),
+        ]
+    return params
+
+
 def build_table(plant, wind: Wind, link=None) -> ParamTable:
-    """Every parameter of one vehicle: wind, plant, battery and drive faults, then those of registered providers."""
+    """Every parameter of one vehicle: wind, plant, battery, drive and sensor faults, then those of
+    registered providers."""
     table = ParamTable(wind_params(wind) + plant_fault_params(plant) + battery_fault_params(plant)
-                       + drive_fault_params(plant))
+                       + drive_fault_params(plant) + sensor_fault_params(link))
     context = SimContext(plant, wind, link)
     for provider in PROVIDERS:
         for p in provider(context):
