@@ -164,11 +164,21 @@ def add_ardupilot_params(sub) -> None:
 
 
 # --- sitl run / demo / px4-airframe (PX4 link, sitl/daemon.py) ---------------------------------
+def cmd_run(args) -> int:
+    from .daemon import run_command
+    if args.count > 1:
+        from .fleet import run_fleet
+        return run_fleet(sys.argv[sys.argv.index("run") + 1:], args.instance, args.count)
+    return run_command(args)
+
+
 def add_run(sub) -> None:
-    from .daemon import add_run_arguments, run_command
+    from .daemon import add_run_arguments
     p = sub.add_parser("run", help="the simulator daemon: serve PX4 (TCP 4560+N) or ArduPilot (JSON)")
     add_run_arguments(p)
-    p.set_defaults(func=run_command)
+    p.add_argument("--count", type=int, default=1,
+                   help="start this many vehicles, instances N, N+1, ... (one process each; sitl/fleet.py)")
+    p.set_defaults(func=cmd_run)
 
 
 def cmd_demo(args) -> int:

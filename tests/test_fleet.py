@@ -1,0 +1,39 @@
+"""`sitl run --count K` starts K vehicles whose ports and sysids do not clash (real subprocesses)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from sitl.fleet import child_argv
+
+
+def test_child_arguments_replace_count_and_instance():
+    argv = ["--airframe", "quad_x", "--count", "3", "--instance=4", "--fast"]
+    assert child_argv(argv, 6) == ["--airframe", "quad_x", "--fast", "--instance", "6"]
+
+
+def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
+                          "--instance", "31", "--count", "2", "--no-log"], cwd=tmp_path, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines: list[str] = []
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end and sum("listening on" in line for line in lines) < 2:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+        listening = [line for line in lines if "listening on" in line]
+        assert len(listening) == 2, "".join(lines)
+        assert any("udp:127.0.0.1:9312" in line for line in listening)
+        assert any("udp:127.0.0.1:9322" in line for line in listening)
+        monitors = [line for line in lines if "monitoring:" in line]
+        assert any("sysid 231" in m or "15631" in m for m in monitors), "".join(lines)
+    finally:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(30)
