@@ -3,7 +3,8 @@
 Vehicle i runs as `sitl run ... --instance N+i`, so every port shifts the way PX4 (TCP 4560+N) and
 ArduPilot (UDP 9002+10N) shift theirs and each has its own monitoring port (15600+N) and sysid
 (200+N). One process per vehicle keeps each lockstep loop on its own core-sized slice of the machine
-(the Python loops would otherwise share one interpreter lock). SIGINT/SIGTERM stop them all.
+(the Python loops would otherwise share one interpreter lock). SIGINT/SIGTERM to this process stop
+them all (each vehicle gets it once).
 """
 from __future__ import annotations
 
@@ -36,8 +37,9 @@ def run_fleet(argv: list[str], first_instance: int, count: int) -> int:
         print(f"sitl run --count {count}: {', '.join(clash)} would be the same for every vehicle; "
               f"leave it out (each vehicle gets its own from its instance)", file=sys.stderr)
         return 2
-    procs = [subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", *child_argv(argv, first_instance + i)])
-             for i in range(count)]
+    # each in its own session, so a terminal's Ctrl-C reaches only this process, which passes it on once
+    procs = [subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", *child_argv(argv, first_instance + i)],
+                              start_new_session=True) for i in range(count)]
 
     def stop(signum, frame):
         for p in procs:

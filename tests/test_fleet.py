@@ -19,7 +19,7 @@ def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
                           "--instance", "31", "--count", "2", "--no-log"], cwd=tmp_path, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     try:
         end = time.monotonic() + 120
@@ -35,5 +35,9 @@ def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
         monitors = [line for line in lines if "monitoring:" in line]
         assert any("sysid 231" in m or "15631" in m for m in monitors), "".join(lines)
     finally:
-        os.killpg(p.pid, signal.SIGTERM)
-        p.wait(30)
+        p.send_signal(signal.SIGTERM)            # the fleet passes it on to each vehicle once
+        try:
+            assert p.wait(60) == 0
+        finally:
+            if p.poll() is None:
+                p.kill()
