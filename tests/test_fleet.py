@@ -23,7 +23,7 @@ def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
     lines: list[str] = []
     try:
         end = time.monotonic() + 120
-        while time.monotonic() < end and sum("listening on" in line for line in lines) < 2:
+        while time.monotonic() < end and sum("monitoring:" in line for line in lines) < 2:
             line = p.stdout.readline()
             if not line:
                 break
@@ -33,7 +33,8 @@ def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
         assert any("udp:127.0.0.1:9312" in line for line in listening)
         assert any("udp:127.0.0.1:9322" in line for line in listening)
         monitors = [line for line in lines if "monitoring:" in line]
-        assert any("sysid 231" in m or "15631" in m for m in monitors), "".join(lines)
+        assert any("sysid 231 on udp:127.0.0.1:15631" in m for m in monitors), "".join(lines)
+        assert any("sysid 232 on udp:127.0.0.1:15632" in m for m in monitors), "".join(lines)
     finally:
         p.send_signal(signal.SIGTERM)            # the fleet passes it on to each vehicle once
         try:
