@@ -82,10 +82,16 @@ def levels_of(airframe) -> list[str]:
     return out
 
 
-def bench_all(paths=None, seconds: float = 1.0) -> list[dict]:
+def bench_all(paths=None, seconds: float = 1.0, lockstep_steps: int = 3000) -> list[dict]:
+    """Every airframe at every level; then, per airframe, the PX4 lockstep loop against the fake PX4
+    (rows with ``link`` = ``px4_lockstep``: the daemon's own microseconds per step, mavlink_bridge/px4_bench.py)."""
+    from mavlink_bridge.px4_bench import bench_lockstep
     rows = []
     for path in paths or shipped_airframes():
         airframe = load_airframe(path)
         for level in levels_of(airframe):
             rows.append(bench_plant(airframe, level, seconds))
+        if lockstep_steps:
+            row = bench_lockstep(path, lockstep_steps)
+            rows.append({"link": "px4_lockstep", **row})
     return rows

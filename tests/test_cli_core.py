@@ -31,8 +31,10 @@ def test_trim_json_of_a_quad_has_no_tilt():
 
 def test_bench_json_lists_each_fidelity_of_the_airframe():
     rows = sitl("bench", "--airframe", "quad_x", "--seconds", "0.02", "--json")
-    levels = {r["fidelity"] for r in rows}
+    levels = {r["fidelity"] for r in rows if "link" not in r}
     assert {"mechanical", "first_order"} <= levels
     for r in rows:
         assert r["airframe"] == "quad_x" and r["steps_per_s"] > 0
         assert abs(r["real_time_factor"] - r["steps_per_s"] / 250.0) < 0.1
+    lockstep = [r for r in rows if r.get("link") == "px4_lockstep"]
+    assert len(lockstep) == 1 and lockstep[0]["daemon_us_per_step"] > 0 and lockstep[0]["lockstep_timeouts"] == 0
