@@ -1,7 +1,7 @@
 """ArduPilot's view of an airframe: output channels, PWM ranges, tail tilt, and the parameter file.
 
 Everything ArduCopter must be told about a vehicle comes from the airframe's ``[ardupilot]``
-section, so the shipped ``ardupilot/*.parm`` files are generated, not written by hand, and cannot
+section, so the shipped ``ardupilot_params/*.parm`` files are generated, not written by hand, and cannot
 drift from the airframe files (``sitl ardupilot-params --check`` compares them).
 
 References (all in /work/shared/reference):
@@ -178,7 +178,7 @@ def ardupilot_outputs(airframe: Airframe) -> ArduPilotOutputs:
 SPIN_ARM, SPIN_MIN, SPIN_MAX = 0.10, 0.15, 0.95
 THST_HOVER_MIN, THST_HOVER_MAX = 0.125, 0.6875    # AP_MOTORS_THST_HOVER_MIN/MAX (AP_MotorsMulticopter.h)
 SPIN_MARGIN = 0.03          # MOT_SPIN_MIN guidance: the throttle where the rotors start, plus 0.03
-PARM_DIR = Path(__file__).resolve().parent.parent / "ardupilot"
+PARM_DIR = Path(__file__).resolve().parent.parent / "ardupilot_params"
 
 
 @dataclass(frozen=True)

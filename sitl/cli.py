@@ -165,7 +165,7 @@ def add_ardupilot_params(sub) -> None:
     p = sub.add_parser("ardupilot-params", help="ArduPilot parameter files generated from the airframes")
     p.add_argument("airframe", nargs="*", help="airframe files or shipped names (default: every shipped one)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--write", action="store_true", help="write ardupilot/<airframe>.parm")
+    mode.add_argument("--write", action="store_true", help="write ardupilot_params/<airframe>.parm")
     mode.add_argument("--check", action="store_true", help="fail if a shipped .parm differs from the airframe")
     p.add_argument("--strict", action="store_true", help="also fail on shipped airframes ArduPilot cannot fly")
     p.set_defaults(func=cmd_ardupilot_params)

@@ -210,7 +210,7 @@ class ArduCopterSitl(_Managed):
         self.binary = Path(binary)
         if defaults_dir is None:        # <ardupilot>/build/sitl/bin/arducopter -> <ardupilot>/Tools/...
             defaults_dir = self.binary.resolve().parents[3] / "Tools" / "autotest" / "default_params"
-        params = PROJECT / "ardupilot" / f"{airframe}.parm"
+        params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
         for f in (self.binary, defaults_dir / "copter.parm", params):
             if not f.exists():
                 raise FileNotFoundError(f)

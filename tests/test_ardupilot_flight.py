@@ -1,7 +1,7 @@
 """Closed loop: the fake ArduCopter (mavlink_bridge/fake_ardupilot.py) flies our plant over the JSON link.
 
 It sends real servo packets over UDP on 127.0.0.1, configured only from the shipped ArduPilot
-parameter file (ardupilot/<airframe>.parm), so the channel map, the PWM ranges and the tail-tilt
+parameter file (ardupilot_params/<airframe>.parm), so the channel map, the PWM ranges and the tail-tilt
 sign are all exercised: a wrong one crashes the vehicle. Assertions are on the plant's truth.
 """
 from __future__ import annotations

@@ -20,7 +20,7 @@ GCS_PORT = 14550 + 10 * INSTANCE
 @pytest.fixture
 def flying_quad(tmp_path):
     """Daemon (quad_x, ArduPilot link), fake ArduCopter serving GCS commands, and the client."""
-    params = read_parm((PROJECT / "ardupilot" / "quad_x.parm").read_text())
+    params = read_parm((PROJECT / "ardupilot_params" / "quad_x.parm").read_text())
     with SimDaemon("quad_x", autopilot="ardupilot", instance=INSTANCE, log_dir=tmp_path) as sim:
         gcs = FakeCopterGcs(GCS_PORT, vehicle_type=2)
         copter = FakeArduPilot(params, ("127.0.0.1", 9002 + 10 * INSTANCE), frame_rate_hz=400)
