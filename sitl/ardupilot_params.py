@@ -209,31 +209,11 @@ class ThrustCurve:
 def static_thrust(airframe: Airframe, throttles, speeds: int = 161) -> np.ndarray:
     """Total static thrust (N) of the rotors at each throttle, in steady state, out of ground effect.
 
-    Swept over the rotor speed: the steady throttle of each speed (propulsion.steady_throttle, the
-    largest over the rotors) up to the speed full throttle holds, found by bisection; thrust at a
+    Swept over the rotor speed up to the speed full throttle holds (trim.StaticRotors); thrust at a
     throttle is interpolated on that curve."""
-    from . import propulsion
-    from .plant import KernelParams, evaluate_derivatives
-    from .trim import hover_state
-    params = KernelParams.from_airframe(airframe)
-    model = propulsion.build_propulsion(airframe)
-    n, m = len(airframe.rotors), len(airframe.servos)
-    x = hover_state(airframe, np.zeros(m), 0.0, 0.0)
-
-    def at(w: float) -> tuple[float, float]:
-        """(steady throttle, total thrust) with every rotor at speed w; throttle inf if unreachable."""
-        _, thrusts, torques = evaluate_derivatives(params, x, np.full(n, w), np.zeros(m))
-        try:
-            u = float(np.max(propulsion.steady_throttle(model, airframe, np.full(n, w), torques)))
-        except ValueError:      # a speed the battery cannot drive: above full throttle
-            u = math.inf
-        return u, float(thrusts.sum())
-
-    lo, hi = 0.0, 20000.0
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if at(mid)[0] < 1.0 else (lo, mid)
-    u, t = np.array([at(w) for w in np.linspace(0.0, lo, speeds)]).T
+    from .trim import StaticRotors
+    rotors = StaticRotors(airframe)
+    u, t = np.array([rotors.at(w) for w in np.linspace(0.0, rotors.full_throttle_speed(), speeds)]).T
     # where a range of speeds shares one throttle (an ESC that idles the rotor at zero throttle), the
     # rotor runs at the fastest of them: keep the points below every later throttle
     later_min = np.minimum.accumulate(np.r_[u[1:], math.inf][::-1])[::-1]

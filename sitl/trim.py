@@ -145,29 +145,37 @@ def linearise(params: KernelParams, x0: np.ndarray, rotor_speed, servo_cmd, home
     return a
 
 
-def full_throttle_thrust(airframe: Airframe, fidelity: str | None = None) -> float:
-    """Static thrust of all rotors together at full throttle, in steady state (N), found by
-    bisection on the rotor speed at which the propulsion's steady throttle reaches 1."""
-    params = KernelParams.from_airframe(airframe)
-    model = propulsion.build_propulsion(airframe, fidelity)
-    n, m = len(airframe.rotors), len(airframe.servos)
-    x = hover_state(airframe, np.zeros(m), 0.0, 0.0)
+class StaticRotors:
+    """Every rotor at one speed, static and out of ground effect: the steady throttle that holds that
+    speed (propulsion.steady_throttle, the largest over the rotors; inf where no throttle can, e.g.
+    the battery cannot deliver the power) and the total thrust."""
 
-    def load(w):
-        _, thrusts, torques = evaluate_derivatives(params, x, np.full(n, w), np.zeros(m))
-        return thrusts, torques
+    def __init__(self, airframe: Airframe, fidelity: str | None = None):
+        self.airframe = airframe
+        self.params = KernelParams.from_airframe(airframe)
+        self.model = propulsion.build_propulsion(airframe, fidelity)
+        self.n, self.m = len(airframe.rotors), len(airframe.servos)
+        self.state = hover_state(airframe, np.zeros(self.m), 0.0, 0.0)
 
-    def reachable(w):
+    def at(self, w: float) -> tuple[float, float]:
+        """(steady throttle, total thrust N) with every rotor at w rad/s."""
+        _, thrusts, torques = evaluate_derivatives(self.params, self.state, np.full(self.n, w), np.zeros(self.m))
         try:
-            return np.max(propulsion.steady_throttle(model, airframe, np.full(n, w), load(w)[1])) < 1.0
-        except ValueError:      # no throttle holds this speed (the battery cannot deliver the power)
-            return False
+            u = float(np.max(propulsion.steady_throttle(self.model, self.airframe, np.full(self.n, w), torques)))
+        except ValueError:
+            u = float("inf")
+        return u, float(thrusts.sum())
 
-    lo, hi = 0.0, 20000.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if reachable(mid):
-            lo = mid
-        else:
-            hi = mid
-    return float(load(lo)[0].sum())
+    def full_throttle_speed(self) -> float:
+        """The rotor speed full throttle holds (bisection on at())."""
+        lo, hi = 0.0, 20000.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.at(mid)[0] < 1.0 else (lo, mid)
+        return lo
+
+
+def full_throttle_thrust(airframe: Airframe, fidelity: str | None = None) -> float:
+    """Static thrust of all rotors together at full throttle, in steady state (N)."""
+    rotors = StaticRotors(airframe, fidelity)
+    return rotors.at(rotors.full_throttle_speed())[1]
