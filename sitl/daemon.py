@@ -187,11 +187,7 @@ def run_command(args: argparse.Namespace) -> int:
         return 2
     pace = ("paced by the autopilot" if link.paces_itself else
             "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
-    _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
-         f"{getattr(link, 'endpoint', '?')}")
-    host, port = monitoring.monitor.endpoint
-    _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
-         f"truth log: {monitoring.log_dir or 'off'}")
+    # the handler first: whoever reads 'listening on' may stop us at once
     stop = threading.Event()
 
     def _stop(signum, frame):
@@ -200,6 +196,11 @@ def run_command(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _stop)
+    _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
+         f"{getattr(link, 'endpoint', '?')}")
+    host, port = monitoring.monitor.endpoint
+    _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
+         f"truth log: {monitoring.log_dir or 'off'}")
     try:
         stats = run_loop(plant, link, Pacer(speed), on_step=monitoring)
     except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
