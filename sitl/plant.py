@@ -133,6 +133,11 @@ class Plant:
         self._torques = np.zeros(self.n_rotors)
         self._diag = np.zeros(kernel.D_SIZE)
         self._servo_rate_limit = self.params.servos[:, S_RATE].copy()
+        self._mechanical = self.fidelity == "mechanical"
+        self._level = propulsion.LEVELS[self.fidelity]
+        self._command_shapes = ((self.n_rotors,), (self.n_servos,))
+        self._no_servo = np.zeros(1)          # the kernel's servo command when there are no servos
+        self._dcm = np.empty((3, 3))
         self.faults = PlantFaults.none(self.n_rotors, self.n_servos)
         self._faults_active = False
         self.reset()
@@ -144,11 +149,9 @@ class Plant:
         self.battery_state = propulsion.initial_battery_state(self.propulsion)
         self.time_us = 0
         self._accel[:] = 0.0
-        self._servo_cmd = self.x[RIGID_STATE_SIZE::2].copy()
         self._prop_out[:] = 0.0
         self._prop_out[self.n_rotors:self.n_rotors + 4] = propulsion.battery_readout(self.propulsion,
                                                                                       self.battery_state)
-        self._rotor_cmd = np.zeros(self.n_rotors)
         self._load_coef = np.zeros(self.n_rotors)
         kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
                                 *self.params.args()[5:], self._load_coef)
@@ -183,43 +186,50 @@ class Plant:
         """Advance by dt_us microseconds holding the commands."""
         if dt_us <= 0:
             raise ValueError(f"dt_us must be positive, got {dt_us}")
-        if self.fidelity == "mechanical":
+        if self._mechanical:
             if commands.rotor_speed_rad_s is None:
                 raise ValueError("fidelity 'mechanical' needs ActuatorCommands.rotor_speed_rad_s")
             rotor_cmd = np.asarray(commands.rotor_speed_rad_s, float)
         else:
-            rotor_cmd = np.clip(np.asarray(commands.rotor_throttle, float), 0.0, 1.0)
+            rotor_cmd = np.asarray(commands.rotor_throttle, float)
         servo_cmd = np.asarray(commands.servo_angle_rad, float)
-        if rotor_cmd.shape != (self.n_rotors,) or servo_cmd.shape != (self.n_servos,):
+        if (rotor_cmd.shape, servo_cmd.shape) != self._command_shapes:
             raise ValueError(f"expected {self.n_rotors} rotor and {self.n_servos} servo commands, "
                              f"got {rotor_cmd.shape} and {servo_cmd.shape}")
-        if not (np.all(np.isfinite(rotor_cmd)) and np.all(np.isfinite(servo_cmd))):
-            raise ValueError(f"non-finite actuator command: rotors {rotor_cmd}, servos {servo_cmd}")
+        # The usual case checked on plain floats (np.clip and np.all(np.isfinite) cost 1-2 us each on a
+        # handful of values): every command finite (so is their sum; an overflow to inf takes the exact
+        # path) and every throttle already in [0, 1], where np.clip would return the values unchanged.
+        rotors = rotor_cmd.tolist()
+        if math.isfinite(sum(rotors) + sum(servo_cmd.tolist())) and (
+                self._mechanical or (min(rotors, default=0.0) >= 0.0 and max(rotors, default=0.0) <= 1.0)):
+            if not self._mechanical:
+                rotor_cmd = rotor_cmd.copy()      # what np.clip hands the kernel: a fresh array
+        else:
+            if not self._mechanical:
+                rotor_cmd = np.clip(rotor_cmd, 0.0, 1.0)
+            if not (np.all(np.isfinite(rotor_cmd)) and np.all(np.isfinite(servo_cmd))):
+                raise ValueError(f"non-finite actuator command: rotors {rotor_cmd}, servos {servo_cmd}")
         if self._faults_active:
-            if self.fidelity != "mechanical":
+            if not self._mechanical:
                 rotor_cmd = self.faults.rotor_command(rotor_cmd)
             servo_cmd = self.faults.servo_command(servo_cmd)
         dt = dt_us * 1e-6
         n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
         saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
-        servo = servo_cmd if self.n_servos else np.zeros(1)
-        ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd, servo, self.wind_ned, dt,
-                               n_sub, propulsion.LEVELS[self.fidelity], self.home_altitude_m, *self.params.args(),
+        ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd,
+                               servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
+                               self._level, self.home_altitude_m, *self.params.args(),
                                self.propulsion.drive_params, self.propulsion.battery_params, self.propulsion.table,
                                self._load_coef, self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
         if not ok:
             self.x, self.drive_state, self.battery_state = saved
             raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "
                                 f"{rotor_cmd} and servo commands {servo_cmd}; step refused")
-        self._servo_cmd = servo_cmd.copy()
-        self._rotor_cmd = rotor_cmd.copy()
         self.time_us += int(dt_us)
         self._refresh_outputs()
 
     def _refresh_outputs(self) -> None:
-        dcm = np.empty((3, 3))
-        dcm_body_to_ned(self.x[QUAT:QUAT + 4], dcm)
-        self._dcm = dcm
+        dcm_body_to_ned(self.x[QUAT:QUAT + 4], self._dcm)     # read by truth() only, within the call
 
     @property
     def thrusts_n(self) -> np.ndarray:
