@@ -29,6 +29,7 @@ from .servo import S_RATE, build_servo_params
 from .types import ActuatorCommands, Truth
 
 MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
+_GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
 
 
 class PlantDiverged(RuntimeError):
@@ -236,28 +237,37 @@ class Plant:
         return self._thrusts.copy()
 
     def truth(self) -> Truth:
+        """The state after the last step, in arrays of its own (the plant never writes to them again).
+
+        Position, velocity, angular rate and the quaternion are views of one private copy of x (one
+        copy instead of four); the quaternion is normalised in place with np.linalg.norm's own
+        arithmetic (sqrt of x.dot(x)), and the specific force is the same matmul as ever, so every
+        value is bit for bit what the per-field copies gave."""
         x, n = self.x, self.n_rotors
+        xc = x.copy()
+        q = x[QUAT:QUAT + 4]
+        quat = xc[QUAT:QUAT + 4]
+        np.divide(quat, math.sqrt(q.dot(q)), out=quat)
         accel = self._accel.copy()
-        specific = self._dcm.T @ (accel - np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2]))
-        out = self._prop_out
+        diag = self._diag.tolist()
+        voltage, current, soc, consumed = self._prop_out[n:n + 4].tolist()
         return Truth(
             time_us=self.time_us,
-            position_ned_m=x[POS:POS + 3].copy(),
-            velocity_ned_m_s=x[VEL:VEL + 3].copy(),
-            quaternion_wxyz=x[QUAT:QUAT + 4] / np.linalg.norm(x[QUAT:QUAT + 4]),
-            angular_velocity_frd_rad_s=x[RATE:RATE + 3].copy(),
+            position_ned_m=xc[POS:POS + 3],
+            velocity_ned_m_s=xc[VEL:VEL + 3],
+            quaternion_wxyz=quat,
+            angular_velocity_frd_rad_s=xc[RATE:RATE + 3],
             acceleration_ned_m_s2=accel,
-            specific_force_frd_m_s2=specific,
+            specific_force_frd_m_s2=self._dcm.T @ (accel - _GRAVITY_NED),
             rotor_speed_rad_s=self.drive_state[:, 0].copy(),
             servo_angle_rad=x[RIGID_STATE_SIZE::2].copy(),
-            air_density_kg_m3=float(self._diag[kernel.D_RHO]) if self.time_us else
-            float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
+            air_density_kg_m3=diag[kernel.D_RHO] if self.time_us else float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
             altitude_amsl_m=self.home_altitude_m - float(x[POS + 2]),
             wind_ned_m_s=self.wind_ned.copy(),
-            on_ground=bool(self._diag[kernel.D_CONTACTS] > 0) if self.time_us else True,
-            battery_voltage_v=float(out[n]),
-            battery_current_a=float(out[n + 1]),
-            battery_soc=float(out[n + 2]),
-            battery_consumed_mah=float(out[n + 3]),
-            motor_current_a=out[n + 4:2 * n + 4].copy(),
+            on_ground=diag[kernel.D_CONTACTS] > 0 if self.time_us else True,
+            battery_voltage_v=voltage,
+            battery_current_a=current,
+            battery_soc=soc,
+            battery_consumed_mah=consumed,
+            motor_current_a=self._prop_out[n + 4:2 * n + 4].copy(),
         )
