@@ -251,23 +251,24 @@ class Plant:
         accel = self._accel.copy()
         diag = self._diag.tolist()
         voltage, current, soc, consumed = self._prop_out[n:n + 4].tolist()
-        return Truth(
-            time_us=self.time_us,
-            position_ned_m=xc[POS:POS + 3],
-            velocity_ned_m_s=xc[VEL:VEL + 3],
-            quaternion_wxyz=quat,
-            angular_velocity_frd_rad_s=xc[RATE:RATE + 3],
-            acceleration_ned_m_s2=accel,
-            specific_force_frd_m_s2=self._dcm.T @ (accel - _GRAVITY_NED),
-            rotor_speed_rad_s=self.drive_state[:, 0].copy(),
-            servo_angle_rad=x[RIGID_STATE_SIZE::2].copy(),
-            air_density_kg_m3=diag[kernel.D_RHO] if self.time_us else float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
-            altitude_amsl_m=self.home_altitude_m - float(x[POS + 2]),
-            wind_ned_m_s=self.wind_ned.copy(),
-            on_ground=diag[kernel.D_CONTACTS] > 0 if self.time_us else True,
-            battery_voltage_v=voltage,
-            battery_current_a=current,
-            battery_soc=soc,
-            battery_consumed_mah=consumed,
-            motor_current_a=self._prop_out[n + 4:2 * n + 4].copy(),
-        )
+        return Truth.from_fields({
+            "time_us": self.time_us,
+            "position_ned_m": xc[POS:POS + 3],
+            "velocity_ned_m_s": xc[VEL:VEL + 3],
+            "quaternion_wxyz": quat,
+            "angular_velocity_frd_rad_s": xc[RATE:RATE + 3],
+            "acceleration_ned_m_s2": accel,
+            "specific_force_frd_m_s2": self._dcm.T @ (accel - _GRAVITY_NED),
+            "rotor_speed_rad_s": self.drive_state[:, 0].copy(),
+            "servo_angle_rad": x[RIGID_STATE_SIZE::2].copy(),
+            "air_density_kg_m3": diag[kernel.D_RHO] if self.time_us else
+            float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
+            "altitude_amsl_m": self.home_altitude_m - float(x[POS + 2]),
+            "wind_ned_m_s": self.wind_ned.copy(),
+            "on_ground": diag[kernel.D_CONTACTS] > 0 if self.time_us else True,
+            "battery_voltage_v": voltage,
+            "battery_current_a": current,
+            "battery_soc": soc,
+            "battery_consumed_mah": consumed,
+            "motor_current_a": self._prop_out[n + 4:2 * n + 4].copy(),
+        })

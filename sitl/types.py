@@ -1,7 +1,7 @@
 """The two records that cross the plant's boundary: commands in, truth out."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
@@ -47,3 +47,18 @@ class Truth:
     battery_soc: float                       # 0..1
     battery_consumed_mah: float
     motor_current_a: np.ndarray              # DC current drawn by each ESC
+
+    @classmethod
+    def from_fields(cls, values: dict) -> "Truth":
+        """Truth(**values), for the plant's hot path: the same object without the generated frozen
+        __init__, which spends ~2 us of a ~10 us Plant.truth() on one object.__setattr__ per field.
+        values must name every field, in the order of the class (Plant.truth does; nothing is checked)."""
+        truth = object.__new__(cls)
+        truth.__dict__.update(values)
+        return truth
+
+
+# from_fields is Truth(**values) only while __init__ does nothing but store the fields
+if (hasattr(Truth, "__post_init__") or hasattr(Truth, "__slots__")
+        or any(f.default is not MISSING or f.default_factory is not MISSING or not f.init for f in fields(Truth))):
+    raise TypeError("Truth.from_fields assumes a plain frozen dataclass: update it with the class")

@@ -1,0 +1,94 @@
+"""Plant.step's command checks and Plant.truth's record: the fast paths keep the plain numpy semantics."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.plant import Plant, PlantDiverged
+from sitl.types import ActuatorCommands, Truth
+
+
+@pytest.fixture(scope="module")
+def tricopter():
+    return load_airframe(resolve_airframe_path("tricopter"))
+
+
+def stepped(airframe, throttle, servo, fidelity="first_order", steps=3):
+    plant = Plant(airframe, fidelity)
+    for _ in range(steps):
+        plant.step(ActuatorCommands(np.asarray(throttle, float), np.asarray(servo, float)), 4000)
+    return plant
+
+
+@pytest.mark.parametrize("throttle", [[1.5, -0.2, 0.7], [math.inf, -math.inf, 0.7], [1e308, 1e308, 0.7],
+                                      [-0.0, 0.0, 1.0]])
+def test_throttle_is_clipped_to_0_1_as_np_clip_does(tricopter, throttle):
+    """Out-of-range and infinite throttles (and sums that overflow) take the exact path: np.clip."""
+    got = stepped(tricopter, throttle, [0.1])
+    want = stepped(tricopter, np.clip(np.asarray(throttle, float), 0.0, 1.0), [0.1])
+    assert np.array_equal(got.x, want.x) and np.array_equal(got.drive_state, want.drive_state)
+
+
+@pytest.mark.parametrize("throttle, servo", [([0.5, math.nan, 0.5], [0.0]), ([0.5, 0.5, 0.5], [math.inf]),
+                                             ([0.5, 0.5, 0.5], [-math.inf]), ([math.nan, 2.0, -1.0], [0.0])])
+def test_non_finite_command_is_refused_with_the_clipped_values(tricopter, throttle, servo):
+    plant = Plant(tricopter)
+    before = plant.x.copy()
+    shown = np.clip(np.asarray(throttle, float), 0.0, 1.0)
+    with pytest.raises(ValueError, match=r"non-finite actuator command") as err:
+        plant.step(ActuatorCommands(np.asarray(throttle), np.asarray(servo)), 4000)
+    assert str(err.value) == f"non-finite actuator command: rotors {shown}, servos {np.asarray(servo, float)}"
+    assert np.array_equal(plant.x, before) and plant.time_us == 0
+
+
+def test_commands_of_the_wrong_shape_or_type(tricopter):
+    plant = Plant(tricopter)
+    with pytest.raises(ValueError, match=r"expected 3 rotor and 1 servo commands, got \(3, 1\) and \(1,\)"):
+        plant.step(ActuatorCommands(np.zeros((3, 1)), np.zeros(1)), 4000)
+    with pytest.raises(ValueError, match=r"got \(3,\) and \(\)"):
+        plant.step(ActuatorCommands(np.zeros(3), np.float64(0.0)), 4000)
+    plant.step(ActuatorCommands([0.5, 0.5, 0.5], [0.0]), 4000)                         # lists are fine
+    plant.step(ActuatorCommands(np.full(3, 0.5, np.float32), np.zeros(1, np.float32)), 4000)
+    with pytest.raises(ValueError, match="needs ActuatorCommands.rotor_speed_rad_s"):
+        Plant(tricopter, "mechanical").step(ActuatorCommands(np.zeros(3), np.zeros(1)), 4000)
+
+
+def test_the_caller_keeps_its_command_arrays(tricopter):
+    plant = Plant(tricopter)
+    throttle, servo = np.full(3, 0.6), np.array([0.05])
+    plant.step(ActuatorCommands(throttle, servo), 4000)
+    assert np.array_equal(throttle, np.full(3, 0.6)) and np.array_equal(servo, [0.05])
+
+
+def test_diverged_step_keeps_the_state_before_it(tricopter):
+    plant = Plant(tricopter)
+    plant.x[3:5] = 1e300
+    before = (plant.x.copy(), plant.drive_state.copy(), plant.battery_state.copy())
+    with pytest.raises(PlantDiverged, match="state became non-finite at t = 0 us"):
+        plant.step(ActuatorCommands(np.full(3, 0.5), np.zeros(1)), 4000)
+    assert all(np.array_equal(a, b) for a, b in zip((plant.x, plant.drive_state, plant.battery_state), before))
+    assert plant.time_us == 0
+
+
+def test_truth_is_a_plain_frozen_record_of_its_own(tricopter):
+    plant = stepped(tricopter, [0.6, 0.6, 0.6], [0.1])
+    truth = plant.truth()
+    assert list(vars(truth)) == [f.name for f in dataclasses.fields(Truth)]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        truth.time_us = 0
+    rebuilt = Truth(**vars(truth))
+    assert all(np.array_equal(getattr(rebuilt, k), v) for k, v in vars(truth).items())
+    assert type(truth.air_density_kg_m3) is float and type(truth.on_ground) is bool
+    assert np.linalg.norm(truth.quaternion_wxyz) == pytest.approx(1.0, abs=1e-15)
+    kept = {k: np.copy(v) for k, v in vars(truth).items()}
+    plant.x[:] = 7.0
+    plant.step(ActuatorCommands(np.full(3, 0.9), np.array([0.2])), 4000)
+    plant.truth()
+    assert all(np.array_equal(getattr(truth, k), v) for k, v in kept.items())
+    arrays = [v for v in vars(truth).values() if isinstance(v, np.ndarray)]
+    for mine in (plant.x, plant.drive_state, plant.battery_state, plant.wind_ned, plant._accel, plant._prop_out):
+        assert not any(np.shares_memory(mine, a) for a in arrays)
