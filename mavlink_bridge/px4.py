@@ -45,6 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.link import StepRequest  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.sensors import Home, MapProjection, SensorConfig, SensorSample, SensorSuite  # noqa: E402
@@ -55,10 +56,7 @@ UDP_BASE_PORT = 14560
 DEFAULT_STEP_US = 4000                       # 250 Hz, IMU_INTEG_RATE 250 (§1.4)
 SIM_SYSID, SIM_COMPID = 1, 200               # what Gazebo packs with; PX4 does not check (§1.2)
 
-FIELDS_ACCEL = 0x0007
-FIELDS_GYRO = 0x0038
-FIELDS_MAG = 0x01C0
-FIELDS_BARO = 0x1A00                         # ABS_PRESSURE | PRESSURE_ALT | TEMPERATURE (PX4 SensorSource::BARO)
+from mavlink_bridge.px4_wire import FIELDS_ACCEL, FIELDS_BARO, FIELDS_GYRO, FIELDS_MAG  # noqa: E402,F401
 MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED          # 128
 FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
@@ -71,90 +69,78 @@ _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_ve
 
 def _i(value: float, lo: int, hi: int) -> int:
     """Round and clamp to an integer field's range (never raises on a large value)."""
-    return int(min(hi, max(lo, round(value))))
+    r = round(value)
+    return lo if r < lo else hi if r > hi else r
 
 
 class Encoder:
-    """MAVLink 2 framing of the messages sent every step, with ``struct`` layouts of common.xml
-    (fields by size, extensions last, trailing zero bytes dropped) and the CRC with crc_extra:
-    byte for byte what pymavlink packs (the tests compare), at a fraction of its cost."""
-
-    HEADER = struct.Struct("<BBBBBBBHB")
+    """MAVLink 2 framing of what the link sends (``px4_wire``): the per-step messages are packed by
+    compiled code straight into ``out``, the others (HIL_GPS) from a ``struct`` payload; byte for
+    byte what pymavlink packs (the tests compare), at a fraction of its cost."""
 
     def __init__(self, sysid: int = SIM_SYSID, compid: int = SIM_COMPID):
         self.sysid, self.compid = sysid, compid
         self.seq = 0
+        self.out = px4_wire.frame_buffer(3)        # HIL_SENSOR, HIL_GPS, HIL_STATE_QUATERNION of one step
+        self._payload = px4_wire.payload_buffer()
 
-    def frame(self, msg_class, payload: bytes) -> bytes:
-        payload = payload.rstrip(b"\0") or b"\0"
-        msgid = msg_class.id
-        body = self.HEADER.pack(0xFD, len(payload), 0, 0, self.seq, self.sysid, self.compid,
-                                msgid & 0xFFFF, msgid >> 16) + payload
-        self.seq = (self.seq + 1) & 0xFF
-        crc = mavlink.x25crc(body[1:] + bytes((msg_class.crc_extra,))).crc
-        return body + crc.to_bytes(2, "little")
+    def _next_seq(self) -> int:
+        seq, self.seq = self.seq, (self.seq + 1) & 0xFF
+        return seq
+
+    def frame_into(self, pos: int, msg_class, payload: bytes) -> int:
+        """Frame a packed payload at out[pos:]; returns the end position."""
+        n = len(payload)
+        self._payload[:n] = np.frombuffer(payload, np.uint8)
+        return px4_wire.write_frame(self.out, pos, self._payload, n, self._next_seq(), self.sysid, self.compid,
+                                    msg_class.id, msg_class.crc_extra)
+
+    def hil_sensor_into(self, pos: int, time_usec: int, sample: SensorSample) -> int:
+        return px4_wire.encode_hil_sensor(self.out, pos, self._payload, self._next_seq(), self.sysid, self.compid,
+                                          time_usec, sample.values, sample.has)
+
+    def hil_state_quaternion_into(self, pos: int, time_usec: int, truth: Truth, origin: np.ndarray) -> int:
+        return px4_wire.encode_hil_state_quaternion(
+            self.out, pos, self._payload, self._next_seq(), self.sysid, self.compid, time_usec,
+            truth.position_ned_m, truth.velocity_ned_m_s, truth.quaternion_wxyz, truth.angular_velocity_frd_rad_s,
+            truth.acceleration_ned_m_s2, truth.wind_ned_m_s, truth.air_density_kg_m3, origin)
 
 
-_HIL_SENSOR = struct.Struct("<Q13fIB")
 _HIL_GPS = struct.Struct("<QiiiHHHhhhHBBBH")
-_HIL_STATE_QUATERNION = struct.Struct("<Q7fiii3h2H3h")
-_HIL_ACTUATOR_CONTROLS = struct.Struct("<QQ16fB")        # time_usec, flags, controls, mode
+
+
+def projection_origin(projection: MapProjection, home: Home) -> np.ndarray:
+    """(lat0 rad, lon0 rad, home altitude m): what the compiled HIL_STATE_QUATERNION encoder projects about."""
+    return np.array([projection.lat_rad, projection.lon_rad, home.alt_m])
 
 
 def pack_hil_sensor(enc: Encoder, time_usec: int, s: SensorSample) -> bytes:
     """HIL_SENSOR (107) in PX4's units: m/s^2, rad/s, gauss, hPa, degC; fields_updated by group
-    (a group that is off, sitl/sensors.py SensorFault, is left out of fields_updated and sent as 0)."""
-    fields = 0
-    ax = ay = az = gx = gy = gz = mx = my = mz = 0.0
-    if s.accel_frd_m_s2 is not None:
-        fields |= FIELDS_ACCEL
-        ax, ay, az = s.accel_frd_m_s2.tolist()
-    if s.gyro_frd_rad_s is not None:
-        fields |= FIELDS_GYRO
-        gx, gy, gz = s.gyro_frd_rad_s.tolist()
-    if s.mag_frd_gauss is not None:
-        fields |= FIELDS_MAG
-        mx, my, mz = s.mag_frd_gauss.tolist()
-    p_hpa = alt = temp = 0.0
-    if s.pressure_pa is not None:
-        fields |= FIELDS_BARO
-        p_hpa, alt, temp = s.pressure_pa / 100.0, s.pressure_altitude_m, s.temperature_c
-    return enc.frame(mavlink.MAVLink_hil_sensor_message, _HIL_SENSOR.pack(
-        time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0))
+    (a group without a new sample, or off, sitl/sensors.py SensorFault, is left out and sent as 0)."""
+    return enc.out[:enc.hil_sensor_into(0, time_usec, s)].tobytes()
 
 
-def pack_hil_gps(enc: Encoder, utc_usec: int, fix) -> bytes:
+def hil_gps_payload(utc_usec: int, fix) -> bytes:
     """HIL_GPS (113): degE7, mm, eph/epv in cm (as PX4 reads them, §1.5), cm/s NED, cog in cdeg."""
     vn, ve, vd = (float(v) for v in fix.velocity_ned_m_s)
     ground = math.hypot(vn, ve)
     cog = _i((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
-    return enc.frame(mavlink.MAVLink_hil_gps_message, _HIL_GPS.pack(
+    return _HIL_GPS.pack(
         utc_usec, _i(fix.lat_deg * 1e7, -900000000, 900000000),
         _i(fix.lon_deg * 1e7, -1800000000, 1800000000), _i(fix.alt_m * 1000.0, -2**31, 2**31 - 1),
         _i(fix.eph_m * 100.0, 0, 65534), _i(fix.epv_m * 100.0, 0, 65534), _i(ground * 100.0, 0, 65534),
         _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
-        cog, fix.fix_type, fix.satellites, 0, 0))
+        cog, fix.fix_type, fix.satellites, 0, 0)
+
+
+def pack_hil_gps(enc: Encoder, utc_usec: int, fix) -> bytes:
+    return enc.out[:enc.frame_into(0, mavlink.MAVLink_hil_gps_message, hil_gps_payload(utc_usec, fix))].tobytes()
 
 
 def pack_hil_state_quaternion(enc: Encoder, time_usec: int, truth: Truth, projection: MapProjection,
                               home: Home) -> bytes:
     """HIL_STATE_QUATERNION (115): ground truth; lat/lon by PX4's MapProjection, alt mm, cm/s, mm/s^2."""
-    n, e, d = truth.position_ned_m.tolist()
-    vn, ve, vd = truth.velocity_ned_m_s.tolist()
-    wn, we, wd = truth.wind_ned_m_s.tolist()
-    lat, lon = projection.reproject(n, e)
-    tas = math.sqrt((vn - wn) ** 2 + (ve - we) ** 2 + (vd - wd) ** 2)       # air-relative
-    ias = tas * math.sqrt(max(truth.air_density_kg_m3, 0.0) / 1.225)
-    ax, ay, az = (a * 1000.0 for a in truth.acceleration_ned_m_s2.tolist())  # PX4 divides by 1000 (§1.6)
-    p, q, r = truth.angular_velocity_frd_rad_s.tolist()
-    qw, qx, qy, qz = truth.quaternion_wxyz.tolist()
-    return enc.frame(mavlink.MAVLink_hil_state_quaternion_message, _HIL_STATE_QUATERNION.pack(
-        time_usec, qw, qx, qy, qz, p, q, r,
-        _i(lat * 1e7, -900000000, 900000000), _i(lon * 1e7, -1800000000, 1800000000),
-        _i((home.alt_m - d) * 1000.0, -2**31, 2**31 - 1),
-        _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
-        _i(ias * 100.0, 0, 65535), _i(tas * 100.0, 0, 65535),
-        _i(ax, -32768, 32767), _i(ay, -32768, 32767), _i(az, -32768, 32767)))
+    return enc.out[:enc.hil_state_quaternion_into(0, time_usec, truth, projection_origin(projection, home))].tobytes()
 
 
 class ActuatorMap:
@@ -162,10 +148,10 @@ class ActuatorMap:
 
     def __init__(self, airframe: Airframe):
         px4 = airframe.section("px4")
-        self.motor_channels = [int(c) for c in px4["motor_channels"]]
-        self.servo_channels = [int(c) for c in px4["servo_channels"]]
-        self.servo_min = np.array([s.min_rad for s in airframe.servos])
-        self.servo_max = np.array([s.max_rad for s in airframe.servos])
+        self.motor_channels = np.array([int(c) for c in px4["motor_channels"]], np.int64)
+        self.servo_channels = np.array([int(c) for c in px4["servo_channels"]], np.int64)
+        self.servo_min = np.array([s.min_rad for s in airframe.servos], float)
+        self.servo_max = np.array([s.max_rad for s in airframe.servos], float)
         self.non_finite = 0
 
     def idle(self) -> ActuatorCommands:
@@ -173,17 +159,14 @@ class ActuatorMap:
         return ActuatorCommands(np.zeros(len(self.motor_channels)), 0.5 * (self.servo_min + self.servo_max))
 
     def decode(self, controls, mode: int) -> ActuatorCommands:
-        c = [float(v) for v in controls]
-        bad = [i for i, v in enumerate(c) if not math.isfinite(v)]
-        if bad:
-            self.non_finite += len(bad)
-            for i in bad:
-                c[i] = 0.0
-        if not mode & MODE_ARMED:
-            return self.idle()
-        throttle = np.array([min(1.0, max(0.0, c[i])) for i in self.motor_channels])
-        u = np.array([min(1.0, max(-1.0, c[i])) for i in self.servo_channels])
-        return ActuatorCommands(throttle, self.servo_min + 0.5 * (u + 1.0) * (self.servo_max - self.servo_min))
+        """Motors clamped to [0, 1]; servos [-1, 1] -> [min_rad, max_rad]; non-finite values count as 0
+        (``controls``, if an array of 16 floats, is overwritten with what was used)."""
+        if not (isinstance(controls, np.ndarray) and controls.dtype == np.float64):
+            controls = np.array(controls, float)
+        throttle, servo = np.empty(self.motor_channels.size), np.empty(self.servo_channels.size)
+        self.non_finite += px4_wire.map_actuators(controls, bool(mode & MODE_ARMED), self.motor_channels,
+                                                  self.servo_channels, self.servo_min, self.servo_max, throttle, servo)
+        return ActuatorCommands(throttle, servo)
 
 
 class BatteryReporter:
@@ -398,6 +381,7 @@ class Px4Link:
         self.log = log
         self.udp = udp
         self.sensors = SensorSuite(self.home, sensor_config, imu_interval_us=self.step_us)
+        self._projection_origin = projection_origin(self.sensors.projection, self.home)
         self.actuators = ActuatorMap(airframe)
         self.stats = LinkStats()
         self.utc_start_us = int(time.time() * 1e6) if utc_start_us is None else int(utc_start_us)
@@ -413,6 +397,8 @@ class Px4Link:
             self.battery = BatteryReporter(battery_port, 1 + instance, airframe.section("battery")["cells_in_series"],
                                            host)
         self._enc = Encoder()
+        self._rx_payload = px4_wire.payload_buffer()
+        self._rx_controls = np.zeros(16)
         self._closed = False
         self._connected = udp            # UDP: we talk first, from the start
         self._new_session()
@@ -442,22 +428,23 @@ class Px4Link:
             raise ValueError(f"PX4 time must increase: {t} us after {self._sent_time_us} us")
         sample = self.sensors.sample(truth)
         # The plant refuses a non-finite step (PlantDiverged); still, PX4 must never get a NaN:
-        # one cheap test of what it integrates (specific force, rates, attitude) per step.
-        if not math.isfinite(truth.specific_force_frd_m_s2.sum() + truth.angular_velocity_frd_rad_s.sum()
-                             + truth.quaternion_wxyz.sum()):
+        # one cheap test of what it integrates (the sensor readings and the attitude) per step.
+        if not math.isfinite(sum(sample.values.tolist()) + sum(truth.quaternion_wxyz.tolist())):
             bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
-            raise ValueError(f"plant truth not finite at t = {truth.time_us} us: {bad}")
-        out = [pack_hil_sensor(self._enc, t, sample)]
+            raise ValueError(f"plant truth or sensor readings not finite at t = {truth.time_us} us: {bad}")
+        enc = self._enc
+        end = enc.hil_sensor_into(0, t, sample)
         self.stats.sensor_messages += 1
         if sample.gps is not None:
-            out.append(pack_hil_gps(self._enc, self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
+            end = enc.frame_into(end, mavlink.MAVLink_hil_gps_message, hil_gps_payload(
+                self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
             self.stats.gps_messages += 1
         if self._state_interval_us > 0 and t >= self._next_state_us:
-            out.append(pack_hil_state_quaternion(self._enc, t, truth, self.sensors.projection, self.home))
+            end = enc.hil_state_quaternion_into(end, t, truth, self._projection_origin)
             self.stats.state_messages += 1
             self._next_state_us = max(self._next_state_us + self._state_interval_us, t - self._state_interval_us + 1)
         self._sent_time_us = t
-        if not self.transport.send(b"".join(out)):
+        if not self.transport.send(enc.out[:end]):
             self._end_session("PX4 closed the connection")
 
     def next_step(self) -> StepRequest | None:
@@ -554,22 +541,18 @@ class Px4Link:
 
     def _fast_actuators(self, data: bytes) -> int:
         """Decode the whole, valid, unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames at the start of
-        data (after start-up PX4 sends nothing else); return how many bytes they took. Anything else
-        (other messages, a partial or corrupt frame) is left to pymavlink's parser."""
+        data (after start-up PX4 sends nothing else) with the compiled decoder; return how many bytes
+        they took. Anything else (other messages, a partial or corrupt frame) is left to pymavlink."""
+        buf = np.frombuffer(data, np.uint8)
         pos, n = 0, len(data)
-        cls = mavlink.MAVLink_hil_actuator_controls_message
-        while n - pos >= 12 and data[pos] == 0xFD and data[pos + 2] == 0:
-            length = data[pos + 1]
-            end = pos + 12 + length
-            if end > n or (data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16) != cls.id:
+        while pos < n:
+            end, time_usec, mode, flags = px4_wire.decode_actuator_controls(buf, pos, n, self._rx_payload,
+                                                                            self._rx_controls)
+            if end == pos:
                 break
-            crc = mavlink.x25crc(data[pos + 1:end - 2] + bytes((cls.crc_extra,))).crc
-            if crc != (data[end - 2] | data[end - 1] << 8) or length > _HIL_ACTUATOR_CONTROLS.size:
-                break
-            f = _HIL_ACTUATOR_CONTROLS.unpack(data[pos + 10:end - 2].ljust(_HIL_ACTUATOR_CONTROLS.size, b"\0"))
             self.stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = \
                 self.stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) + 1
-            self._handle_actuators(f[0], f[2:18], f[18], f[1])
+            self._handle_actuators(time_usec, self._rx_controls, mode, flags)
             pos = end
         return pos
 

@@ -12,14 +12,15 @@ __version__ = "0.1.0"
 
 
 def _numba_cache_dir() -> Path:
-    """A numba cache folder per version of this package's compiled modules.
+    """A numba cache folder per version of the compiled modules of sitl and mavlink_bridge.
 
     numba's cache=True checks only the source file of the function it loads, not the functions it
     calls from other modules, so a cached kernel would keep an edited frame or propeller model; a
     folder keyed by the hash of every module that uses numba cannot go stale (and editing a module
     without compiled code recompiles nothing)."""
     digest = hashlib.sha1()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
+    root = Path(__file__).parent.parent
+    for path in sorted([*root.joinpath("sitl").glob("*.py"), *root.joinpath("mavlink_bridge").glob("*.py")]):
         source = path.read_bytes()
         if b"numba" in source:
             digest.update(path.name.encode())

@@ -36,6 +36,7 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 
 from sitl.atmosphere import STANDARD_GRAVITY_M_S2, isa, pressure_altitude_m
 from sitl.types import Truth
@@ -127,6 +128,15 @@ def rotation_body_to_ned(q_wxyz: np.ndarray) -> np.ndarray:
     ])
 
 
+def ned_to_body(q_wxyz: np.ndarray, v_ned: tuple[float, float, float]) -> np.ndarray:
+    """R(q)^T v: a NED vector in FRD body axes (the transpose of rotation_body_to_ned, in floats)."""
+    w, x, y, z = q_wxyz.tolist()
+    n, e, d = v_ned
+    return np.array(((1 - 2 * (y * y + z * z)) * n + 2 * (x * y + w * z) * e + 2 * (x * z - w * y) * d,
+                     2 * (x * y - w * z) * n + (1 - 2 * (x * x + z * z)) * e + 2 * (y * z + w * x) * d,
+                     2 * (x * z + w * y) * n + 2 * (y * z - w * x) * e + (1 - 2 * (x * x + y * y)) * d))
+
+
 def decimal_year(utc: _dt.datetime) -> float:
     start = _dt.datetime(utc.year, 1, 1, tzinfo=_dt.timezone.utc)
     end = _dt.datetime(utc.year + 1, 1, 1, tzinfo=_dt.timezone.utc)
@@ -152,21 +162,43 @@ class NoiseModel:
     turn_on_bias_sigma: float = 0.0
 
 
+@njit(cache=True)
+def gauss_markov_read(true_value, rows, row, state, scale, offset, full_scale, out, at):
+    """One 3-axis reading: out[at:at+3] = true + scale (b + b0 + sigma_w w) + offset, saturated at
+    +-full_scale, after the bias step b <- phi b + sigma_b w' (module docstring). ``rows[row]``
+    are this sample's six standard normal draws (three for the bias, three for the white noise);
+    state = (b 3, turn-on bias b0 3, phi, sigma_b, sigma_w)."""
+    phi, sigma_b, sigma_w = state[6], state[7], state[8]
+    for i in range(3):
+        b = state[i]
+        if sigma_b > 0.0:
+            b = phi * b + sigma_b * rows[row, i]
+            state[i] = b
+        v = true_value[i] + scale * (b + state[3 + i] + sigma_w * rows[row, 3 + i]) + offset
+        out[at + i] = min(full_scale, max(-full_scale, v))
+
+
 class _GaussMarkov3:
-    """White noise plus a first-order Gauss-Markov bias, discretised exactly for the sample interval.
-    Normal draws come in blocks (one per sample: three for the bias, three for the white noise), which
-    keeps the per-step cost of the daemon low and the sequence fixed by the seed."""
+    """White noise plus a first-order Gauss-Markov bias, discretised exactly for the sample interval
+    (``gauss_markov_read``, compiled: this runs twice in every step of the daemon). Normal draws come
+    in blocks of BLOCK samples; the sequence is fixed by the seed."""
 
     BLOCK = 1024
+    _ZERO = np.zeros(3)
 
     def __init__(self, model: NoiseModel, rng: np.random.Generator):
         self.model = model
         self.rng = rng
-        self.turn_on = rng.normal(0.0, model.turn_on_bias_sigma, 3) if model.turn_on_bias_sigma > 0 else np.zeros(3)
-        self.bias = np.zeros(3)
-        self._draws = np.empty((0, 6))
+        self.state = np.zeros(9)
+        if model.turn_on_bias_sigma > 0:
+            self.state[3:6] = rng.normal(0.0, model.turn_on_bias_sigma, 3)
+        self._rows = np.empty((0, 6))
         self._next = 0
         self._dt = None
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self.state[0:3]
 
     def white_sigma(self, dt_s: float) -> float:
         return self.model.noise_density / math.sqrt(dt_s)
@@ -174,21 +206,26 @@ class _GaussMarkov3:
     def _coefficients(self, dt_s: float) -> None:
         m = self.model
         self._dt = dt_s
-        self._sigma_w = self.white_sigma(dt_s)
-        self._phi = math.exp(-dt_s / m.bias_correlation_time_s)
-        self._sigma_b = math.sqrt(m.random_walk ** 2 * m.bias_correlation_time_s / 2.0 * (1.0 - self._phi ** 2))
+        phi = math.exp(-dt_s / m.bias_correlation_time_s)
+        sigma_b = math.sqrt(m.random_walk ** 2 * m.bias_correlation_time_s / 2.0 * (1.0 - phi ** 2))
+        self.state[6:9] = phi, sigma_b, self.white_sigma(dt_s)
 
-    def sample(self, dt_s: float) -> np.ndarray:
+    def read(self, dt_s: float, true_value: np.ndarray, scale: float, offset: float, full_scale: float,
+             out: np.ndarray, at: int) -> None:
+        """out[at:at+3]: the reading of true_value, taken dt_s after the previous one."""
         if dt_s != self._dt:
             self._coefficients(dt_s)
-        if self._next == len(self._draws):
-            self._draws = self.rng.standard_normal((self.BLOCK, 6))
+        if self._next == len(self._rows):
+            self._rows = self.rng.standard_normal((self.BLOCK, 6))
             self._next = 0
-        row = self._draws[self._next]
+        gauss_markov_read(true_value, self._rows, self._next, self.state, scale, offset, full_scale, out, at)
         self._next += 1
-        if self.model.random_walk > 0.0:
-            self.bias = self._phi * self.bias + self._sigma_b * row[:3]
-        return self.bias + self.turn_on + self._sigma_w * row[3:]
+
+    def sample(self, dt_s: float) -> np.ndarray:
+        """The noise alone (bias plus white noise) of one sample."""
+        out = np.empty(3)
+        self.read(dt_s, self._ZERO, 1.0, 0.0, math.inf, out, 0)
+        return out
 
 
 @dataclass(frozen=True)
@@ -248,18 +285,44 @@ class GpsFix:
     fix_type: int = 3
 
 
+HAS_ACCEL, HAS_GYRO, HAS_MAG, HAS_BARO = 1, 2, 4, 8      # SensorSample.has: groups with a new sample
+
+
 @dataclass
 class SensorSample:
-    """What the sensors read after one step; ``None`` for a sensor that has no new sample (or is off)."""
+    """What the sensors read after one step, as one flat array (what the links encode from):
+    ``values`` = accel FRD m/s^2 (3), gyro FRD rad/s (3), mag FRD gauss (3), pressure Pa, temperature
+    degC, pressure altitude m; ``has`` = the HAS_* bits of the groups with a new sample (a sensor
+    that is off or not due has its bit clear). The properties read one group, None when absent."""
 
     time_us: int
-    accel_frd_m_s2: np.ndarray | None
-    gyro_frd_rad_s: np.ndarray | None
-    mag_frd_gauss: np.ndarray | None = None
-    pressure_pa: float | None = None
-    temperature_c: float | None = None
-    pressure_altitude_m: float | None = None
+    values: np.ndarray
+    has: int
     gps: GpsFix | None = None
+
+    @property
+    def accel_frd_m_s2(self) -> np.ndarray | None:
+        return self.values[0:3] if self.has & HAS_ACCEL else None
+
+    @property
+    def gyro_frd_rad_s(self) -> np.ndarray | None:
+        return self.values[3:6] if self.has & HAS_GYRO else None
+
+    @property
+    def mag_frd_gauss(self) -> np.ndarray | None:
+        return self.values[6:9] if self.has & HAS_MAG else None
+
+    @property
+    def pressure_pa(self) -> float | None:
+        return float(self.values[9]) if self.has & HAS_BARO else None
+
+    @property
+    def temperature_c(self) -> float | None:
+        return float(self.values[10]) if self.has & HAS_BARO else None
+
+    @property
+    def pressure_altitude_m(self) -> float | None:
+        return float(self.values[11]) if self.has & HAS_BARO else None
 
 
 @dataclass
@@ -282,20 +345,17 @@ class SensorFaults:
     baro: SensorFault = field(default_factory=SensorFault)
     gps: SensorFault = field(default_factory=SensorFault)      # off = GPS loss (no fix)
 
+    def any_off_or_stuck(self) -> bool:
+        a, g, m, b, p = self.accel, self.gyro, self.mag, self.baro, self.gps       # every step: no generator
+        return a.off or a.stuck or g.off or g.stuck or m.off or m.stuck or b.off or b.stuck or p.off or p.stuck
 
-@dataclass
-class _Due:
-    """A sample clock: due at the first call, then every interval_us of sim time."""
 
-    interval_us: int
-    next_us: int | None = None
+_FIRST_SAMPLE = -2 ** 62                  # a sample clock's due time before its first sample
 
-    def take(self, t_us: int) -> bool:
-        if self.next_us is not None and t_us < self.next_us:
-            return False
-        self.next_us = t_us + self.interval_us if self.next_us is None or self.next_us + self.interval_us <= t_us \
-            else self.next_us + self.interval_us
-        return True
+
+def _next_due(due_us: int, interval_us: int, t_us: int) -> int:
+    """The next sample time of a clock due at due_us that fired at t_us (re-anchored after a gap)."""
+    return t_us + interval_us if due_us + interval_us <= t_us else due_us + interval_us
 
 
 class SensorSuite:
@@ -312,8 +372,8 @@ class SensorSuite:
         if year is None:
             year = decimal_year(_dt.datetime.now(_dt.timezone.utc))
         self.field_ned_gauss = wmm_field_ned_gauss(home, year)
+        self._field_ned = tuple(self.field_ned_gauss.tolist())
         self.faults = SensorFaults()          # kept across reset(): a fault is the user's setting
-        self._held: dict[str, object] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -329,9 +389,9 @@ class SensorSuite:
         self._gps_error_time_us: int | None = None
         self._delay_line: deque[Truth] = deque()
         self._last_time_us: int | None = None
-        self._mag_due = _Due(c.mag_interval_us)
-        self._baro_due = _Due(c.baro_interval_us)
-        self._gps_due = _Due(c.gps_interval_us)
+        self._mag_next_us = self._baro_next_us = self._gps_next_us = _FIRST_SAMPLE
+        self._held: dict[int, np.ndarray] = {}
+        self._held_gps: GpsFix | None = None
 
     # -- one step ------------------------------------------------------------------------------
     def sample(self, truth: Truth) -> SensorSample:
@@ -340,41 +400,58 @@ class SensorSuite:
             else self.imu_interval_us * 1e-6
         self._last_time_us = t
         f = self.faults
-        accel = truth.specific_force_frd_m_s2 + f.accel.noise_scale * self._accel.sample(dt_s) + f.accel.bias
-        gyro = truth.angular_velocity_frd_rad_s + f.gyro.noise_scale * self._gyro.sample(dt_s) + f.gyro.bias
-        if np.abs(accel).max() > ACCEL_RANGE_M_S2:
-            accel = np.clip(accel, -ACCEL_RANGE_M_S2, ACCEL_RANGE_M_S2)
-        if np.abs(gyro).max() > GYRO_RANGE_RAD_S:
-            gyro = np.clip(gyro, -GYRO_RANGE_RAD_S, GYRO_RANGE_RAD_S)
-        out = SensorSample(t, self._faulted("accel", accel), self._faulted("gyro", gyro))
-        if self._mag_due.take(t):
-            r_bn = rotation_body_to_ned(truth.quaternion_wxyz)
-            noise = self._mag.sample(self.config.mag_interval_us * 1e-6)
-            out.mag_frd_gauss = self._faulted("mag", r_bn.T @ self.field_ned_gauss + f.mag.noise_scale * noise
-                                              + f.mag.bias)
-        if self._baro_due.take(t):
+        values = np.zeros(12)
+        self._accel.read(dt_s, truth.specific_force_frd_m_s2, f.accel.noise_scale, f.accel.bias, ACCEL_RANGE_M_S2,
+                         values, 0)
+        self._gyro.read(dt_s, truth.angular_velocity_frd_rad_s, f.gyro.noise_scale, f.gyro.bias, GYRO_RANGE_RAD_S,
+                        values, 3)
+        has = HAS_ACCEL | HAS_GYRO
+        if t >= self._mag_next_us:
+            self._mag_next_us = _next_due(self._mag_next_us, self.config.mag_interval_us, t)
+            body = ned_to_body(truth.quaternion_wxyz, self._field_ned)
+            self._mag.read(self.config.mag_interval_us * 1e-6, body, f.mag.noise_scale, f.mag.bias, math.inf,
+                           values, 6)
+            has |= HAS_MAG
+        if t >= self._baro_next_us:
+            self._baro_next_us = _next_due(self._baro_next_us, self.config.baro_interval_us, t)
             temperature_k, pressure_pa, _ = isa(truth.altitude_amsl_m)
-            p = self._faulted("baro", pressure_pa + f.baro.noise_scale * self.config.baro_noise_pa
-                              * self._baro_rng.standard_normal() + f.baro.bias)
-            if p is not None:
-                out.pressure_pa = p
-                out.temperature_c = temperature_k - 273.15
-                out.pressure_altitude_m = pressure_altitude_m(p)
+            p = pressure_pa + f.baro.noise_scale * self.config.baro_noise_pa * self._baro_rng.standard_normal() \
+                + f.baro.bias
+            values[9:12] = p, temperature_k - 273.15, pressure_altitude_m(p)
+            has |= HAS_BARO
         self._delay_line.append(truth)
-        if self._gps_due.take(t):
-            fix = self._gps_fix(t)
-            out.gps = None if fix is None else self._faulted("gps", fix)
-        return out
+        gps = None
+        if t >= self._gps_next_us:
+            self._gps_next_us = _next_due(self._gps_next_us, self.config.gps_interval_us, t)
+            gps = self._gps_fix(t)
+        if f.any_off_or_stuck():
+            has, gps = self._apply_off_and_stuck(values, has, gps)
+        held = self._held                  # every group's latest sample, for a stuck fault
+        held[HAS_ACCEL] = held[HAS_GYRO] = values
+        if has & HAS_MAG:
+            held[HAS_MAG] = values
+        if has & HAS_BARO:
+            held[HAS_BARO] = values
+        if gps is not None:
+            self._held_gps = gps
+        return SensorSample(t, values, has, gps)
 
-    def _faulted(self, name: str, value):
-        """The sample as the faulty sensor gives it: None when off, its last sample when stuck."""
-        fault = getattr(self.faults, name)
-        if fault.off:
-            return None
-        if fault.stuck and name in self._held:
-            return self._held[name]
-        self._held[name] = value
-        return value
+    def _apply_off_and_stuck(self, values: np.ndarray, has: int, gps: GpsFix | None):
+        """A sensor that is off has no sample; a stuck one repeats its last sample (before the fault)."""
+        for fault, bit, cols in ((self.faults.accel, HAS_ACCEL, slice(0, 3)), (self.faults.gyro, HAS_GYRO, slice(3, 6)),
+                                 (self.faults.mag, HAS_MAG, slice(6, 9)), (self.faults.baro, HAS_BARO, slice(9, 12))):
+            if not has & bit:
+                continue
+            if fault.off:
+                has &= ~bit
+            elif fault.stuck and bit in self._held:
+                values[cols] = self._held[bit][cols]
+        gps_fault = self.faults.gps
+        if gps is not None and gps_fault.off:
+            gps = None
+        elif gps is not None and gps_fault.stuck and self._held_gps is not None:
+            gps = self._held_gps
+        return has, gps
 
     def _gps_fix(self, t_us: int) -> GpsFix | None:
         """The truth of delay_us ago with its position error; None until the delay line has filled."""

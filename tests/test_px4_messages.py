@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from mavlink_bridge.px4 import (ActuatorMap, Encoder, Px4Link, pack_hil_gps, pack_hil_sensor,  # noqa: E402
                                 pack_hil_state_quaternion)
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
-from sitl.sensors import GpsFix, Home, MapProjection, SensorSample  # noqa: E402
+from sitl.sensors import HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, GpsFix, Home, MapProjection, SensorSample  # noqa: E402
 from sitl.types import Truth  # noqa: E402
 
 CRC_EXTRA = {107: 108, 113: 124, 115: 4}
@@ -48,11 +48,10 @@ def pymavlink_bytes(msg) -> bytes:
 
 
 def sample(mag=True, baro=True) -> SensorSample:
-    return SensorSample(time_us=123456, accel_frd_m_s2=np.array([0.1, -0.2, -9.81]),
-                        gyro_frd_rad_s=np.array([0.01, 0.02, -0.03]),
-                        mag_frd_gauss=np.array([0.21, 0.01, 0.43]) if mag else None,
-                        pressure_pa=95480.5 if baro else None, temperature_c=11.98 if baro else None,
-                        pressure_altitude_m=488.2 if baro else None)
+    """Accel and gyro always; mag and baro when asked (the slots of an absent group hold junk)."""
+    values = np.array([0.1, -0.2, -9.81, 0.01, 0.02, -0.03, 0.21, 0.01, 0.43, 95480.5, 11.98, 488.2])
+    return SensorSample(time_us=123456, values=values,
+                        has=HAS_ACCEL | HAS_GYRO | (HAS_MAG if mag else 0) | (HAS_BARO if baro else 0))
 
 
 @pytest.mark.parametrize("mag, baro, bits", [(False, False, 0x003F), (True, False, 0x01FF),
