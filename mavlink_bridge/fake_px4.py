@@ -25,6 +25,7 @@ import math
 import os
 import select
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -338,14 +339,21 @@ class FakePx4:
 
 
 def echo_px4(port: int, throttle: float, host: str = "127.0.0.1") -> int:
-    """The cheapest lockstep partner (for ``sitl bench``): answers every HIL_SENSOR at once with the
-    same armed controls, until the simulator closes the connection. Returns the answers sent."""
+    """The cheapest lockstep partner (for ``sitl bench``): answers every HIL_SENSOR (id 0) at once with
+    the same armed controls and its time_usec, until the simulator closes the connection. It splits
+    the stream into MAVLink 2 frames by their length bytes and packs its answer with ``struct``, so
+    that its own work (and what it evicts from a shared CPU's caches) stays small beside the daemon's;
+    whether our frames are valid MAVLink is the business of the tests, not of this partner.
+    Returns the answers sent."""
     sock = socket.create_connection((host, port), timeout=30.0)
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    mav, parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1), mavlink.MAVLink(None)
+    cls = mavlink.MAVLink_hil_actuator_controls_message
+    body = struct.Struct("<QQ16fB")
     controls = [float(throttle)] * N_OUTPUTS
     mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    sent = 0
+    extra = bytes((cls.crc_extra,))
+    sent = seq = 0
+    pending = b""
     with sock:
         while True:
             try:
@@ -354,14 +362,45 @@ def echo_px4(port: int, throttle: float, host: str = "127.0.0.1") -> int:
                 break
             if not data:
                 break
-            out = [mavlink.MAVLink_hil_actuator_controls_message(m.time_usec, controls, mode, 1).pack(mav)
-                   for m in parser.parse_buffer(data) or [] if m.get_type() == "HIL_SENSOR" and m.id == 0]
+            buf, pos, out = pending + data, 0, []
+            while len(buf) - pos >= 12 and buf[pos] == 0xFD:
+                end = pos + 12 + buf[pos + 1] + (13 if buf[pos + 2] & 1 else 0)
+                if end > len(buf):
+                    break
+                if buf[pos + 7:pos + 10] == b"\x6b\0\0" and (buf[pos + 1] < 65 or buf[pos + 74] == 0):  # 107, id 0
+                    payload = body.pack(int.from_bytes(buf[pos + 10:pos + 18], "little"), 1, *controls, mode)
+                    payload = payload.rstrip(b"\0") or b"\0"
+                    head = bytes((0xFD, len(payload), 0, 0, seq, 1, 1, cls.id, 0, 0))
+                    out.append(head + payload + mavlink.x25crc(head[1:] + payload + extra).crc.to_bytes(2, "little"))
+                    seq = (seq + 1) & 0xFF
+                pos = end
+            pending = buf[pos:] if len(buf) - pos < 65536 else b""
             if out:
                 sent += len(out)
                 try:
                     sock.sendall(b"".join(out))
                 except OSError:
                     break
+    return sent
+
+
+def bare_echo(port: int, host: str = "127.0.0.1") -> int:
+    """The socket floor's partner (``sitl bench``): answers every chunk it receives with one fixed,
+    pre-packed HIL_ACTUATOR_CONTROLS frame, parsing nothing, until the connection closes."""
+    sock = socket.create_connection((host, port), timeout=30.0)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    reply = mavlink.MAVLink_hil_actuator_controls_message(
+        1, [0.5] * N_OUTPUTS, mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 1).pack(mavlink.MAVLink(None, 1, 1))
+    sent = 0
+    with sock:
+        while True:
+            try:
+                if not sock.recv(65536):
+                    break
+                sock.sendall(reply)
+            except OSError:
+                break
+            sent += 1
     return sent
 
 
@@ -375,7 +414,12 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=float, default=300.0)
     p.add_argument("--echo", type=float, default=None, metavar="THROTTLE",
                    help="no mission: answer every HIL_SENSOR with this throttle on all outputs (benchmarks)")
+    p.add_argument("--bare", action="store_true", help="no mission: answer every chunk with one fixed frame "
+                   "(the socket floor of sitl bench)")
     a = p.parse_args(argv)
+    if a.bare:
+        print(f"answered {bare_echo(a.port)} chunks")
+        return 0
     if a.echo is not None:
         print(f"answered {echo_px4(a.port, a.echo)} HIL_SENSOR messages")
         return 0

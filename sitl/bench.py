@@ -84,7 +84,8 @@ def levels_of(airframe) -> list[str]:
 
 def bench_all(paths=None, seconds: float = 1.0, lockstep_steps: int = 3000) -> list[dict]:
     """Every airframe at every level; then, per airframe, the PX4 lockstep loop against the fake PX4
-    (rows with ``link`` = ``px4_lockstep``: the daemon's own microseconds per step, mavlink_bridge/px4_bench.py)."""
+    (rows with ``link`` = ``px4_lockstep``, one per CPU placement: the daemon's own microseconds per
+    step beside the socket floor, mavlink_bridge/px4_bench.py)."""
     from mavlink_bridge.px4_bench import bench_lockstep
     rows = []
     for path in paths or shipped_airframes():
@@ -92,6 +93,5 @@ def bench_all(paths=None, seconds: float = 1.0, lockstep_steps: int = 3000) -> l
         for level in levels_of(airframe):
             rows.append(bench_plant(airframe, level, seconds))
         if lockstep_steps:
-            row = bench_lockstep(path, lockstep_steps)
-            rows.append({"link": "px4_lockstep", **row})
+            rows.extend({"link": "px4_lockstep", **row} for row in bench_lockstep(path, lockstep_steps))
     return rows

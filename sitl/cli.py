@@ -102,7 +102,7 @@ def add_trim(sub) -> None:
 def cmd_bench(args) -> int:
     from .bench import bench_all
     paths = [resolve_airframe_path(a) for a in args.airframe] if args.airframe else None
-    rows = bench_all(paths, seconds=args.seconds, lockstep_steps=0 if args.no_lockstep else 3000)
+    rows = bench_all(paths, seconds=args.seconds, lockstep_steps=0 if args.no_lockstep else args.lockstep_steps)
     if args.json:
         print(json.dumps(rows))
         return 0
@@ -111,12 +111,15 @@ def cmd_bench(args) -> int:
         if "link" not in r:
             print(f"{r['airframe']:16s} {r['fidelity']:12s} {r['steps_per_s']:10d} {r['real_time_factor']:12.1f}"
                   f" {r['python_steps_per_s']:15d}")
-    print(f"\nPX4 lockstep against the fake PX4 (--fast): {'airframe':16s} {'daemon us/step':>15s} "
+    print("\nPX4 lockstep against the fake PX4 in --fast mode (median of 3 runs; the daemon's own CPU time per step,"
+          "\nexcluding the plant; the socket floor is a bare TCP ping-pong of the same frames, same placement):")
+    print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'socket floor us':>16s} "
           f"{'plant us/step':>14s} {'steps/s':>8s} {'x real time':>12s}")
     for r in rows:
         if "link" in r:
-            print(f"{'':45s}{r['airframe']:16s} {r['daemon_us_per_step']:15.1f} {r['plant_us_per_step']:14.1f}"
-                  f" {r['steps_per_s']:8d} {r['real_time_factor']:12.1f}")
+            print(f"{r['airframe']:16s} {r['placement']:14s} {r['daemon_us_per_step']:15.1f} "
+                  f"{r['socket_floor_us_per_step']:16.1f} {r['plant_us_per_step']:14.1f} {r['steps_per_s']:8.0f} "
+                  f"{r['real_time_factor']:12.1f}")
     return 0
 
 
@@ -125,6 +128,8 @@ def add_bench(sub) -> None:
     p.add_argument("--airframe", action="append", help="only these (repeatable); default: every shipped airframe")
     p.add_argument("--seconds", type=float, default=1.0, help="time spent per measurement")
     p.add_argument("--no-lockstep", action="store_true", help="leave out the PX4 lockstep round trip")
+    p.add_argument("--lockstep-steps", type=int, default=3000, metavar="N",
+                   help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 

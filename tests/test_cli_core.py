@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+from mavlink_bridge.px4_bench import placements
+
 
 def sitl(*args):
     r = subprocess.run([sys.executable, "-m", "sitl.cli", *args], capture_output=True, text=True, timeout=300)
@@ -30,11 +32,14 @@ def test_trim_json_of_a_quad_has_no_tilt():
 
 
 def test_bench_json_lists_each_fidelity_of_the_airframe():
-    rows = sitl("bench", "--airframe", "quad_x", "--seconds", "0.02", "--json")
+    rows = sitl("bench", "--airframe", "quad_x", "--seconds", "0.02", "--lockstep-steps", "300", "--json")
     levels = {r["fidelity"] for r in rows if "link" not in r}
     assert {"mechanical", "first_order"} <= levels
     for r in rows:
         assert r["airframe"] == "quad_x" and r["steps_per_s"] > 0
         assert abs(r["real_time_factor"] - r["steps_per_s"] / 250.0) < 0.1
     lockstep = [r for r in rows if r.get("link") == "px4_lockstep"]
-    assert len(lockstep) == 1 and lockstep[0]["daemon_us_per_step"] > 0 and lockstep[0]["lockstep_timeouts"] == 0
+    # one row per CPU placement of the fake PX4 (same CPU, separate CPUs), each beside its socket floor
+    assert [r["placement"] for r in lockstep] == [name for name, _, _ in placements()]
+    for r in lockstep:
+        assert r["daemon_us_per_step"] > 0 and r["socket_floor_us_per_step"] > 0 and r["lockstep_timeouts"] == 0
