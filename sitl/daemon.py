@@ -202,7 +202,7 @@ def run_command(args: argparse.Namespace) -> int:
     _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
          f"truth log: {monitoring.log_dir or 'off'}")
     try:
-        stats = run_loop(plant, link, Pacer(speed), on_step=monitoring)
+        stats = run_loop(plant, link, Pacer(speed), on_step=monitoring, clock=time.thread_time)
     except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
         if stop.is_set():
             return 0
@@ -212,7 +212,10 @@ def run_command(args: argparse.Namespace) -> int:
     finally:
         link.close()
         monitoring.close()
-    _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s")
+    per_step_us = 1e6 / max(stats.steps, 1)
+    _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s; "
+         f"CPU per step: link {stats.link_s * per_step_us:.1f} us (receive, decode, sensors, encode, send), "
+         f"plant {stats.plant_s * per_step_us:.1f} us")
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import select
 import signal
 import socket
@@ -272,6 +273,10 @@ def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
     assert proc.returncode == 0, text
     assert "PX4 connected" in text and "first HIL_ACTUATOR_CONTROLS" in text and "waiting for the next PX4" in text
     assert text.count("listening on") == 1
+    # the stop line: every answer of the fake PX4 was a step, and the daemon's own CPU time per step
+    stopped = re.search(r"stopped after (\d+) steps, .* CPU per step: link ([\d.]+) us .*, plant ([\d.]+) us", text)
+    assert stopped, text
+    assert int(stopped[1]) >= flight.controls_sent and float(stopped[2]) > 0 and float(stopped[3]) > 0
 
 
 @pytest.mark.parametrize("pause_s", [0.0, 1.5])
