@@ -217,15 +217,20 @@ class Plant:
         dt = dt_us * 1e-6
         n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
         saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
-        ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd,
-                               servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
-                               self._level, self.home_altitude_m, *self.params.args(),
-                               self.propulsion.drive_params, self.propulsion.battery_params, self.propulsion.table,
-                               self._load_coef, self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
+        try:
+            ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd,
+                                   servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
+                                   self._level, self.home_altitude_m, *self.params.args(),
+                                   self.propulsion.drive_params, self.propulsion.battery_params,
+                                   self.propulsion.table, self._load_coef, self._prop_out, self._accel, self._thrusts,
+                                   self._torques, self._diag)
+            why = ""
+        except ValueError as e:          # advance_propulsion refused a sub-step: the state is half-advanced
+            ok, why = False, f" ({e})"
         if not ok:
             self.x, self.drive_state, self.battery_state = saved
             raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "
-                                f"{rotor_cmd} and servo commands {servo_cmd}; step refused")
+                                f"{rotor_cmd} and servo commands {servo_cmd}; step refused{why}")
         self.time_us += int(dt_us)
         self._refresh_outputs()
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl import propulsion
 from sitl.plant import Plant, PlantDiverged
 from sitl.types import ActuatorCommands, Truth
 
@@ -72,6 +73,17 @@ def test_diverged_step_keeps_the_state_before_it(tricopter):
         plant.step(ActuatorCommands(np.full(3, 0.5), np.zeros(1)), 4000)
     assert all(np.array_equal(a, b) for a, b in zip((plant.x, plant.drive_state, plant.battery_state), before))
     assert plant.time_us == 0
+
+
+def test_a_drive_that_goes_non_finite_mid_step_keeps_the_state_before_it(tricopter):
+    """advance_propulsion raises inside the kernel after earlier sub-steps moved the state on."""
+    plant = stepped(tricopter, [0.6, 0.6, 0.6], [0.1], fidelity="averaged")
+    before = (plant.x.copy(), plant.drive_state.copy(), plant.battery_state.copy(), plant.time_us)
+    plant.propulsion.drive_params[0, propulsion.R_PH] = np.nan       # a corrupted winding resistance
+    with pytest.raises(PlantDiverged, match="drive state became non-finite"):
+        plant.step(ActuatorCommands(np.full(3, 0.6), np.array([0.1])), 4000)
+    after = (plant.x, plant.drive_state, plant.battery_state)
+    assert all(np.array_equal(a, b) for a, b in zip(after, before)) and plant.time_us == before[3]
 
 
 def test_truth_is_a_plain_frozen_record_of_its_own(tricopter):
