@@ -17,6 +17,9 @@ Used by ``sitl demo`` and the tests in place of a PX4 build. What it does, in PX
 - Flies a mission with :class:`sitl.reference_controller.ReferenceController` on the ground truth it
   receives (HIL_STATE_QUATERNION, positions by PX4's MapProjection from the first lat/lon it saw,
   as PX4 builds its ground-truth local position, §1.6), lands, disarms, and disconnects.
+- Or, with a ground-station port (``gcs``, ``--gcs-port``: mavlink_bridge/fake_px4_gcs.py), flies
+  what a ground station commands there as PX4 v1.16 would (arm, take-off, Hold, reposition,
+  missions, land), for the flight-test API in CI, until it is stopped or the simulator goes away.
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import argparse
 import math
 import os
 import select
+import signal
 import socket
 import struct
 import sys
@@ -112,7 +116,7 @@ class FakePx4:
     def __init__(self, airframe: Airframe, mission: list[Waypoint], *, host: str = "127.0.0.1", port: int = 4560,
                  udp: bool = False, startup_us: int = 80_000, arm_after_us: int = 1_000_000,
                  reach_radius_m: float = 0.4, waypoint_timeout_s: float = 40.0, sysid: int = 1,
-                 controller: ReferenceController | None = None, notify=None):
+                 controller: ReferenceController | None = None, notify=None, gcs=None, stop=None):
         self.airframe = airframe
         self.mission = list(mission)
         self.host, self.port, self.udp = host, port, udp
@@ -120,6 +124,8 @@ class FakePx4:
         self.reach_radius_m, self.waypoint_timeout_s = reach_radius_m, waypoint_timeout_s
         self.controller = controller or ReferenceController(airframe)
         self.notify = notify                 # called with each log line as it happens
+        self.gcs = gcs                       # a FakePx4Gcs: fly what it commands instead of the mission
+        self.stop = stop                     # a threading.Event (or anything with is_set) ending run()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
@@ -181,7 +187,11 @@ class FakePx4:
                 self._greet()
                 greeted = True
             while self._done_at_s is None or self._sim_s() < self._done_at_s + 0.5:
+                if self.stop is not None and self.stop.is_set():
+                    break
                 if time.monotonic() > deadline:
+                    if self.gcs is not None:
+                        break                  # served for as long as asked
                     raise TimeoutError(f"fake PX4: mission not finished in {timeout_s} s (phase {self._phase})")
                 r, _, _ = select.select([self.sock], [], [], 0.5)
                 if not r:
@@ -241,6 +251,8 @@ class FakePx4:
         if self._projection is None:
             self._projection = MapProjection(m.lat * 1e-7, m.lon * 1e-7)
             self._alt0_m = m.alt * 1e-3
+            if self.gcs is not None:
+                self.gcs.set_origin(self._projection, self._alt0_m)
         n, e = self._projection.project(m.lat * 1e-7, m.lon * 1e-7)
         d = -(m.alt * 1e-3 - self._alt0_m)
         self._state = VehicleState(np.array([n, e, d]), np.array([m.vx, m.vy, m.vz]) * 0.01,
@@ -284,6 +296,8 @@ class FakePx4:
             self.notify(line)
 
     def _step(self, dt_s: float) -> np.ndarray:
+        if self.gcs is not None:
+            return self._step_gcs(dt_s)
         f, t, st = self.flight, self._sim_s(), self._state
         if self._phase == "boot":
             if self._prearm_ok():
@@ -336,6 +350,25 @@ class FakePx4:
         else:
             self._landed_since_s = None
         return self.controller.update(st, sp, self._land_yaw, dt_s, integrate=False)
+
+    def _step_gcs(self, dt_s: float) -> np.ndarray:
+        """One step of what the ground station commands: the GCS side decides, the controller flies."""
+        f, t = self.flight, self._sim_s()
+        target = self.gcs.update(self._state, t, dt_s, self._prearm_ok())
+        if self.gcs.armed != self._armed:
+            self._armed = self.gcs.armed
+            if self._armed:
+                f.armed_at_s = t
+                self._note("armed")
+            else:
+                f.disarmed_at_s = t
+                f.completed = f.landed = f.max_altitude_m > 0.5
+                self._note("disarmed")
+        if target is None:
+            self.controller.reset()
+            return np.zeros(N_OUTPUTS)
+        setpoint, yaw, integrate = target
+        return self.controller.update(self._state, setpoint, yaw, dt_s, integrate=integrate)
 
 
 def echo_px4(port: int, throttle: float, host: str = "127.0.0.1") -> int:
@@ -408,28 +441,75 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mavlink_bridge.fake_px4",
                                 description="a fake PX4 that flies a mission against the simulator")
     p.add_argument("--airframe", default="quad_x")
-    p.add_argument("--port", type=int, default=4560)
+    p.add_argument("--instance", type=int, default=0,
+                   help="PX4 instance N (px4 -i N): simulator port 4560+N (UDP 14560+N), sysid 1+N, GCS link "
+                        "bound to 18570+N")
+    p.add_argument("--port", type=int, default=None, help="simulator port (default from --instance)")
     p.add_argument("--udp", action="store_true")
     p.add_argument("--mission", choices=("hover", "demo"), default="hover")
-    p.add_argument("--timeout", type=float, default=300.0)
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds of wall clock: for the mission (default 300), or to serve a GCS (default: no limit)")
+    p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
+                   help="be a ground-station link as PX4's: send to UDP 127.0.0.1:PORT (PX4: 14550), answer "
+                        "whoever talks to it, and fly what it commands instead of --mission")
+    p.add_argument("--gcs-local-port", type=int, default=None, metavar="PORT",
+                   help="port the GCS link binds (default 18570+N as PX4; 0: any free port)")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id of the GCS link (default 1+N as PX4)")
     p.add_argument("--echo", type=float, default=None, metavar="THROTTLE",
                    help="no mission: answer every HIL_SENSOR with this throttle on all outputs (benchmarks)")
     p.add_argument("--bare", action="store_true", help="no mission: answer every chunk with one fixed frame "
                    "(the socket floor of sitl bench)")
     a = p.parse_args(argv)
+    port = a.port if a.port is not None else (14560 if a.udp else 4560) + a.instance
     if a.bare:
-        print(f"answered {bare_echo(a.port)} chunks")
+        print(f"answered {bare_echo(port)} chunks")
         return 0
     if a.echo is not None:
-        print(f"answered {echo_px4(a.port, a.echo)} HIL_SENSOR messages")
+        print(f"answered {echo_px4(port, a.echo)} HIL_SENSOR messages")
         return 0
     airframe = load_airframe(resolve_airframe_path(a.airframe))
-    mission = hover_mission() if a.mission == "hover" else demo_mission()
-    flight = FakePx4(airframe, mission, port=a.port, udp=a.udp).run(a.timeout)
-    for line in flight.log:
-        print(line)
-    print(f"completed={flight.completed} max_altitude_m={flight.max_altitude_m:.2f} controls_sent={flight.controls_sent}")
-    return 0 if flight.completed else 1
+    if a.gcs_port is None:
+        mission = hover_mission() if a.mission == "hover" else demo_mission()
+        flight = FakePx4(airframe, mission, port=port, udp=a.udp).run(300.0 if a.timeout is None else a.timeout)
+        for line in flight.log:
+            print(line)
+        print(f"completed={flight.completed} max_altitude_m={flight.max_altitude_m:.2f} "
+              f"controls_sent={flight.controls_sent}")
+        return 0 if flight.completed else 1
+    return serve_gcs(airframe, a, port)
+
+
+def serve_gcs(airframe: Airframe, a: argparse.Namespace, port: int) -> int:
+    """``--gcs-port``: fly what a ground station commands until SIGTERM / SIGINT, the timeout, or the
+    simulator closing the connection (exit code 0 for the first two)."""
+    import threading
+
+    from mavlink_bridge.fake_px4_gcs import FakePx4Gcs
+    from sitl.px4_airframe import MAV_TYPES
+
+    sysid = 1 + a.instance if a.sysid is None else a.sysid
+    local = 18570 + a.instance if a.gcs_local_port is None else a.gcs_local_port
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+
+    gcs = FakePx4Gcs(a.gcs_port, MAV_TYPES.get(len(airframe.rotors), (2, ""))[0], local_port=local, sysid=sysid,
+                     notify=say)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    fake = FakePx4(airframe, [], port=port, udp=a.udp, arm_after_us=2_000_000, sysid=sysid, notify=say, gcs=gcs,
+                   stop=stop)
+    host, bound = gcs.address
+    say(f"fake PX4 {airframe.name}: simulator on {'udp' if a.udp else 'tcp'}:127.0.0.1:{port}, ground station "
+        f"udp:{host}:{bound} -> 127.0.0.1:{a.gcs_port}, sysid {sysid}")
+    try:
+        flight = fake.run(1e9 if a.timeout is None else a.timeout)
+    finally:
+        gcs.close()
+    say(f"served: flights completed={flight.completed} max_altitude_m={flight.max_altitude_m:.2f} "
+        f"controls_sent={flight.controls_sent} sim_time_s={flight.end_time_s:.1f}")
+    return 0
 
 
 if __name__ == "__main__":
