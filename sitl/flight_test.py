@@ -10,7 +10,7 @@ the plant's truth, each a small object that cleans up after itself.
 `SimDaemon` runs `sitl run` as a subprocess; `TruthMonitor` reads the plant's truth from the
 daemon's monitoring MAVLink system (docs/monitoring.md) and changes its live parameters (wind,
 faults); `ArduCopterSitl` and `Px4Sitl` start the autopilots' own SITL builds with this project's
-parameter or airframe files; `fly_standard_flight` is the flight the issues ask for (take off to
+parameter or airframe files, `FakePx4Process` the stand-in PX4 that CI flies instead; `fly_standard_flight` is the flight the issues ask for (take off to
 10 m, hold 20 s, a four-waypoint mission, land) measured against the truth. The pytest fixtures are
 in sitl/pytest_plugin.py. Every socket is on 127.0.0.1.
 """
@@ -255,6 +255,28 @@ class Px4Sitl(_Managed):
         self.env.pop("PX4_SIM_MODEL", None)
         self.argv = [self.build_dir / "bin" / "px4", "-d", "-i", instance, "-w", self.workdir, self.build_dir / "etc"]
 
+
+
+class FakePx4Process(_Managed):
+    """The stand-in PX4 (mavlink_bridge/fake_px4.py) with PX4 v1.16's ground-station behaviour
+    (mavlink_bridge/fake_px4_gcs.py), as a subprocess: what CI flies the client against instead of
+    a PX4 build. Like PX4 instance N it connects to the daemon on TCP 4560 + N, has sysid 1 + N and
+    sends its ground-station stream from UDP 18570 + N, to ``gcs_port`` (PX4: 14550)."""
+
+    log_name = "fake_px4.log"
+    ready_line = "fake PX4"
+
+    def __init__(self, airframe: str, instance: int = 0, gcs_port: int = 14550, workdir: Path | None = None):
+        self.workdir = Path(workdir or tempfile.mkdtemp(prefix="fake-px4-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.instance, self.gcs_port = instance, gcs_port
+        self.argv = [sys.executable, "-m", "mavlink_bridge.fake_px4", "--airframe", airframe, "--instance", instance,
+                     "--gcs-port", gcs_port]
+        self.env = dict(os.environ, PYTHONPATH=str(PROJECT), PYTHONUNBUFFERED="1")
+
+    @property
+    def gcs_url(self) -> str:
+        return f"udpin:127.0.0.1:{self.gcs_port}"
 
 @dataclass
 class FlightReport:

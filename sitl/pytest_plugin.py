@@ -7,7 +7,8 @@
 
 The autopilot fixtures skip, with the reason, unless the environment names the build:
 ``SITL_ARDUCOPTER`` = path of an ArduCopter SITL binary (``<ardupilot>/build/sitl/bin/arducopter``),
-``SITL_PX4_BUILD`` = a PX4 ``build/px4_sitl_default`` folder. Each fixture stops what it started.
+``SITL_PX4_BUILD`` = a PX4 ``build/px4_sitl_default`` folder; ``fake_px4`` (the stand-in PX4 with
+PX4's ground-station behaviour) needs neither. Each fixture stops what it started.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from .flight_test import ArduCopterSitl, Px4Sitl, SimDaemon
+from .flight_test import ArduCopterSitl, FakePx4Process, Px4Sitl, SimDaemon
 
 
 def _needs(variable: str, what: str) -> Path:
@@ -56,3 +57,13 @@ def arducopter(tmp_path):
 def px4(tmp_path):
     """Factory: px4(airframe, instance=0) -> Px4Sitl (a context)."""
     return _factory(Px4Sitl, _needs("SITL_PX4_BUILD", "a PX4 build/px4_sitl_default folder"), tmp_path)
+
+
+@pytest.fixture
+def fake_px4(tmp_path):
+    """Factory: fake_px4(airframe, instance=0, gcs_port=14550) -> FakePx4Process (a context): the
+    stand-in PX4 with PX4's ground-station behaviour; needs no build, never skips."""
+    def make(airframe: str, **kw) -> FakePx4Process:
+        kw.setdefault("workdir", tmp_path / f"FakePx4Process-{airframe}")
+        return FakePx4Process(airframe, **kw)
+    return make
