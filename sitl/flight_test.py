@@ -10,8 +10,9 @@ the plant's truth, each a small object that cleans up after itself.
 `SimDaemon` runs `sitl run` as a subprocess; `TruthMonitor` reads the plant's truth from the
 daemon's monitoring MAVLink system (docs/monitoring.md) and changes its live parameters (wind,
 faults); `ArduCopterSitl` and `Px4Sitl` start the autopilots' own SITL builds with this project's
-parameter or airframe files, `FakePx4Process` the stand-in PX4 that CI flies instead; `fly_standard_flight` is the flight the issues ask for (take off to
-10 m, hold 20 s, a four-waypoint mission, land) measured against the truth. The pytest fixtures are
+parameter or airframe files, `FakePx4Process` the stand-in PX4 that CI flies instead;
+`fly_standard_flight` is the flight the issues ask for (take off to 10 m, hold 20 s, a four-waypoint
+mission, land) measured against the truth. The pytest fixtures are
 in sitl/pytest_plugin.py. Every socket is on 127.0.0.1.
 """
 from __future__ import annotations
@@ -256,7 +257,6 @@ class Px4Sitl(_Managed):
         self.argv = [self.build_dir / "bin" / "px4", "-d", "-i", instance, "-w", self.workdir, self.build_dir / "etc"]
 
 
-
 class FakePx4Process(_Managed):
     """The stand-in PX4 (mavlink_bridge/fake_px4.py) with PX4 v1.16's ground-station behaviour
     (mavlink_bridge/fake_px4_gcs.py), as a subprocess: what CI flies the client against instead of
@@ -277,6 +277,7 @@ class FakePx4Process(_Managed):
     @property
     def gcs_url(self) -> str:
         return f"udpin:127.0.0.1:{self.gcs_port}"
+
 
 @dataclass
 class FlightReport:
