@@ -28,6 +28,7 @@ ARDUCOPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOIT
 PX4_MODES = {"POSCTL": (3, 0), "OFFBOARD": (6, 0), "HOLD": (4, 3), "MISSION": (4, 4), "RTL": (4, 5),
              "LAND": (4, 6), "TAKEOFF": (4, 2)}
 EARTH_RADIUS_M = 6371000.0
+HEARTBEAT_INTERVAL_S = 0.2          # our GCS heartbeat (see _send_heartbeat_if_due)
 
 
 class AutopilotError(RuntimeError):
@@ -59,6 +60,8 @@ class AutopilotClient:
         self.log = log
         self.conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=190,
                                                autoreconnect=True)
+        self._next_heartbeat = 0.0
+        self._send_heartbeat_if_due()
         hb = self.conn.wait_heartbeat(timeout=timeout_s)
         if hb is None:
             raise AutopilotError(f"no HEARTBEAT from {url} within {timeout_s} s")
@@ -77,14 +80,29 @@ class AutopilotClient:
             self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, check=False)
 
     # --- receiving -------------------------------------------------------------------------------
+    def _send_heartbeat_if_due(self) -> None:
+        """A ground station's HEARTBEAT: PX4 sends STATUSTEXT only to a link that heard one within
+        2.5 s of *its* clock (telemetry_status HEARTBEAT_TIMEOUT_US; checked with PX4 v1.16), which
+        in lockstep is sim time: every 0.2 s of wall time keeps that up to 12x real time."""
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + HEARTBEAT_INTERVAL_S
+            self.conn.mav.heartbeat_send(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE)
+
+    def _recv(self, timeout_s: float):
+        """One message (or None), waiting no longer than until our next heartbeat."""
+        self._send_heartbeat_if_due()
+        return self.conn.recv_match(blocking=True, timeout=min(HEARTBEAT_INTERVAL_S, max(0.0, timeout_s)))
+
     def pump(self, timeout_s: float = 0.1):
         """Read everything waiting (at least one message or the timeout); keep the latest of each."""
         end = time.monotonic() + timeout_s
         while True:
-            msg = self.conn.recv_match(blocking=True, timeout=max(0.0, end - time.monotonic()))
-            if msg is None:
+            msg = self._recv(end - time.monotonic())
+            if msg is None and time.monotonic() >= end:
                 return
-            self._note(msg)
+            if msg is not None:
+                self._note(msg)
             if time.monotonic() >= end:
                 return
 
@@ -94,10 +112,13 @@ class AutopilotClient:
             return
         if msg.get_srcSystem() != self.system:
             return
+        if kind == "HEARTBEAT" and msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+            return                     # a gimbal, camera or other component: not the flight mode
         self.last[kind] = msg
         if kind == "STATUSTEXT":
-            self.statustext.append(msg.text)
-            self.log(f"autopilot: {msg.text}")
+            text = msg.text.rstrip()   # PX4 ends each text with a tab
+            self.statustext.append(text)
+            self.log(f"autopilot: {text}")
         elif kind == "HOME_POSITION":
             self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "MISSION_ITEM_REACHED":
@@ -121,7 +142,7 @@ class AutopilotClient:
         self.conn.mav.command_long_send(self.system, self.component, cmd, 0, *p)
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            msg = self._recv(0.2)
             if msg is None:
                 continue
             self._note(msg)
@@ -271,8 +292,9 @@ class AutopilotClient:
         self.conn.mav.mission_count_send(self.system, self.component, len(items), MAV.MAV_MISSION_TYPE_MISSION)
         end = time.monotonic() + 30
         while time.monotonic() < end:
+            self._send_heartbeat_if_due()
             msg = self.conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True,
-                                       timeout=1)
+                                       timeout=HEARTBEAT_INTERVAL_S)
             if msg is None:
                 continue
             if msg.get_type() == "MISSION_ACK":

@@ -65,6 +65,8 @@ def test_the_standard_flight_through_the_client_api_against_the_fake_px4(tmp_pat
     for text in ("Armed by external command", "Takeoff detected", "Mission finished, loitering",
                  "Landing detected", "Disarmed by landing"):
         assert f"gcs: {text}" in log, log
+        # and through the client, which PX4 only talks to because it sends a GCS heartbeat; tab stripped
+        assert text in ap.statustext, ap.statustext
     assert time.monotonic() - started < 60
 
 
