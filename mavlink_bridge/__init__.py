@@ -2,3 +2,4 @@
 
 The links convert units and frames at the edge; the plant never imports this package.
 """
+import sitl  # noqa: F401  (first: it points numba's cache at a folder keyed by the compiled sources)
