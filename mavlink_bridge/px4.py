@@ -48,7 +48,8 @@ import numpy as np  # noqa: E402
 from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.link import StepRequest  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
-from sitl.sensors import Home, MapProjection, SensorConfig, SensorSample, SensorSuite  # noqa: E402
+from sitl.sensors import (HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, Home, MapProjection, SensorConfig,  # noqa: E402
+                          SensorSample, SensorSuite)
 from sitl.types import ActuatorCommands, Truth  # noqa: E402
 
 TCP_BASE_PORT = 4560
@@ -383,6 +384,10 @@ class Px4Link:
         self.sensors = SensorSuite(self.home, sensor_config, imu_interval_us=self.step_us)
         self._projection_origin = projection_origin(self.sensors.projection, self.home)
         self.actuators = ActuatorMap(airframe)
+        self._enc = Encoder()
+        self._rx_payload = px4_wire.payload_buffer()
+        self._rx_controls = np.zeros(16)
+        self._warm_up_codec()
         self.stats = LinkStats()
         self.utc_start_us = int(time.time() * 1e6) if utc_start_us is None else int(utc_start_us)
         base = UDP_BASE_PORT if udp else TCP_BASE_PORT
@@ -396,14 +401,25 @@ class Px4Link:
                 raise ValueError(f"{airframe.path}: no [battery] section to report to PX4")
             self.battery = BatteryReporter(battery_port, 1 + instance, airframe.section("battery")["cells_in_series"],
                                            host)
-        self._enc = Encoder()
-        self._rx_payload = px4_wire.payload_buffer()
-        self._rx_controls = np.zeros(16)
         self._closed = False
         self._connected = udp            # UDP: we talk first, from the start
         self._new_session()
         self._session_heartbeats = 0
         self._pending_reset = False
+
+    def _warm_up_codec(self) -> None:
+        """Compile (or load from numba's cache) the per-step codec before PX4 can connect: a PX4 that
+        hears nothing for a second prints "poll timeout" (the plant's kernel: daemon.warm_up)."""
+        frame = mavlink.MAVLink_hil_actuator_controls_message(1, [0.0] * 16, 0, 1).pack(mavlink.MAVLink(None))
+        px4_wire.decode_actuator_controls(np.frombuffer(frame, np.uint8), 0, len(frame), self._rx_payload,
+                                          self._rx_controls)
+        self.actuators.decode(self._rx_controls, MODE_ARMED)
+        self._enc.hil_sensor_into(0, 1, SensorSample(1, np.zeros(12), HAS_ACCEL | HAS_GYRO | HAS_MAG | HAS_BARO))
+        v = np.zeros(3)
+        px4_wire.encode_hil_state_quaternion(self._enc.out, 0, self._enc._payload, 0, 1, 1, 1, v, v,
+                                             np.array([1.0, 0.0, 0.0, 0.0]), v, v, v, 1.2, self._projection_origin)
+        self._enc.frame_into(0, mavlink.MAVLink_hil_gps_message, bytes(_HIL_GPS.size))
+        self._enc.seq = 0
 
     # -- AutopilotLink -------------------------------------------------------------------------
     @property

@@ -374,6 +374,8 @@ class SensorSuite:
         self.field_ned_gauss = wmm_field_ned_gauss(home, year)
         self._field_ned = tuple(self.field_ned_gauss.tolist())
         self.faults = SensorFaults()          # kept across reset(): a fault is the user's setting
+        # compile (or load) the noise step now, not in the first step an autopilot waits for
+        gauss_markov_read(np.zeros(3), np.zeros((1, 6)), 0, np.zeros(9), 1.0, 0.0, 1.0, np.empty(3), 0)
         self.reset()
 
     def reset(self) -> None:

@@ -22,3 +22,17 @@ def test_numba_cache_dir_is_the_keyed_folder_whatever_is_imported_first(first_im
     assert out.returncode == 0, out.stderr
     cache_dir = Path(out.stdout.strip())
     assert cache_dir.parent == tmp_path / "sitl-multicopter" and cache_dir.name.startswith("numba-")
+
+
+def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
+    """A PX4 that connects and then hears nothing for a second prints "poll timeout" (a cold
+    compile of the codec took 4 s): everything a step runs is compiled by the time the port is open."""
+    probe = ("from mavlink_bridge import px4_wire; from sitl import sensors; from mavlink_bridge.px4 import Px4Link;"
+             "from sitl.airframe import load_airframe, resolve_airframe_path;"
+             "link = Px4Link(load_airframe(resolve_airframe_path('tricopter')), port=0, log=lambda s: None);"
+             "fs = [px4_wire.encode_hil_sensor, px4_wire.encode_hil_state_quaternion, px4_wire.write_frame,"
+             "      px4_wire.decode_actuator_controls, px4_wire.map_actuators, sensors.gauss_markov_read];"
+             "print([f.__name__ for f in fs if not f.signatures]); link.close()")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
