@@ -128,15 +128,6 @@ def rotation_body_to_ned(q_wxyz: np.ndarray) -> np.ndarray:
     ])
 
 
-def ned_to_body(q_wxyz: np.ndarray, v_ned: tuple[float, float, float]) -> np.ndarray:
-    """R(q)^T v: a NED vector in FRD body axes (the transpose of rotation_body_to_ned, in floats)."""
-    w, x, y, z = q_wxyz.tolist()
-    n, e, d = v_ned
-    return np.array(((1 - 2 * (y * y + z * z)) * n + 2 * (x * y + w * z) * e + 2 * (x * z - w * y) * d,
-                     2 * (x * y - w * z) * n + (1 - 2 * (x * x + z * z)) * e + 2 * (y * z + w * x) * d,
-                     2 * (x * z + w * y) * n + 2 * (y * z - w * x) * e + (1 - 2 * (x * x + y * y)) * d))
-
-
 def decimal_year(utc: _dt.datetime) -> float:
     start = _dt.datetime(utc.year, 1, 1, tzinfo=_dt.timezone.utc)
     end = _dt.datetime(utc.year + 1, 1, 1, tzinfo=_dt.timezone.utc)
@@ -195,10 +186,6 @@ class _GaussMarkov3:
         self._rows = np.empty((0, 6))
         self._next = 0
         self._dt = None
-
-    @property
-    def bias(self) -> np.ndarray:
-        return self.state[0:3]
 
     def white_sigma(self, dt_s: float) -> float:
         return self.model.noise_density / math.sqrt(dt_s)
@@ -372,7 +359,6 @@ class SensorSuite:
         if year is None:
             year = decimal_year(_dt.datetime.now(_dt.timezone.utc))
         self.field_ned_gauss = wmm_field_ned_gauss(home, year)
-        self._field_ned = tuple(self.field_ned_gauss.tolist())
         self.faults = SensorFaults()          # kept across reset(): a fault is the user's setting
         # compile (or load) the noise step now, not in the first step an autopilot waits for
         gauss_markov_read(np.zeros(3), np.zeros((1, 6)), 0, np.zeros(9), 1.0, 0.0, 1.0, np.empty(3), 0)
@@ -410,7 +396,7 @@ class SensorSuite:
         has = HAS_ACCEL | HAS_GYRO
         if t >= self._mag_next_us:
             self._mag_next_us = _next_due(self._mag_next_us, self.config.mag_interval_us, t)
-            body = ned_to_body(truth.quaternion_wxyz, self._field_ned)
+            body = rotation_body_to_ned(truth.quaternion_wxyz).T @ self.field_ned_gauss
             self._mag.read(self.config.mag_interval_us * 1e-6, body, f.mag.noise_scale, f.mag.bias, math.inf,
                            values, 6)
             has |= HAS_MAG
