@@ -409,7 +409,7 @@ class Px4Link:
 
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the per-step codec before PX4 can connect: a PX4 that
-        hears nothing for a second prints "poll timeout" (the plant's kernel: daemon.warm_up)."""
+        hears nothing for a second prints "poll timeout" (the plant's kernel: Plant.warm_up)."""
         frame = mavlink.MAVLink_hil_actuator_controls_message(1, [0.0] * 16, 0, 1).pack(mavlink.MAVLink(None))
         px4_wire.decode_actuator_controls(np.frombuffer(frame, np.uint8), 0, len(frame), self._rx_payload,
                                           self._rx_controls)

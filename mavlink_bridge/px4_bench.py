@@ -77,6 +77,7 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     home = Home()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
+    plant.warm_up()
     link = Px4Link(airframe, port=0, home=home, sensor_config=SensorConfig(magnetic_year=2026.9),
                    lockstep_timeout_s=1.0, log=lambda s: None)
     stats = LoopStats()

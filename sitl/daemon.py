@@ -22,10 +22,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
-from sitl.types import ActuatorCommands
 
 
 def speed_from_env(env=None) -> float:
@@ -91,6 +88,8 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     """The daemon loop (module docstring). Returns when the link shuts down or after max_steps.
     ``stats`` (optional) is filled as the loop runs, so that ``on_step`` can read it. ``clock`` times
     the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``)."""
+    if not plant.warmed_up:
+        raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
     stats = LoopStats() if stats is None else stats
     t_start = time.perf_counter()
     plant.reset()
@@ -120,15 +119,6 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
             pacer.pace(truth.time_us, real_time=bool(getattr(link, "wants_real_time", False)))
     stats.wall_s = time.perf_counter() - t_start
     return stats
-
-
-def warm_up(plant) -> None:
-    """One throw-away step, before the link listens: the plant's first step compiles its kernel
-    (seconds), which a PX4 that has just connected sees as a silent simulator (one "poll timeout" a
-    second: a real PX4 v1.16 printed five)."""
-    n_rotors, n_servos = len(plant.airframe.rotors), len(plant.airframe.servos)
-    plant.step(ActuatorCommands(np.zeros(n_rotors), np.zeros(n_servos), np.zeros(n_rotors)), 4000)
-    plant.reset()
 
 
 def make_link(autopilot: str, airframe, *, instance: int = 0, udp: bool = False, log=print, **kw):
@@ -173,7 +163,7 @@ def run_command(args: argparse.Namespace) -> int:
             check_speed(speed)
         home = Home.from_env()
         plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-        warm_up(plant)
+        plant.warm_up()
         kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
         from sitl.monitoring import attach_monitoring
@@ -235,7 +225,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     home = Home.from_env()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
-    warm_up(plant)
+    plant.warm_up()
     link = Px4Link(airframe, port=port, home=home, log=log)
     monitoring = None
     if monitoring_args is not None:

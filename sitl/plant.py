@@ -141,7 +141,19 @@ class Plant:
         self._dcm = np.empty((3, 3))
         self.faults = PlantFaults.none(self.n_rotors, self.n_servos)
         self._faults_active = False
+        self.warmed_up = False
         self.reset()
+
+    def warm_up(self) -> None:
+        """One throw-away step, then back to rest: the first step compiles the kernel (or loads it from
+        numba's cache), which takes seconds on a cold cache. Call it before any link listens: no
+        protocol timeout may include a compile (a real PX4 v1.16 printed "poll timeout" five times, and
+        a cold-cache CI run timed out an ArduPilot exchange). ``daemon.run_loop`` refuses a plant that
+        was not warmed up."""
+        commands = ActuatorCommands(np.zeros(self.n_rotors), np.zeros(self.n_servos), np.zeros(self.n_rotors))
+        self.step(commands, 4000)
+        self.reset()
+        self.warmed_up = True
 
     def reset(self, state: np.ndarray | None = None) -> None:
         """At rest on the ground (or at a given state), rotors stopped, battery as initially."""

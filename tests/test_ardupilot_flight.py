@@ -42,6 +42,7 @@ def tilt_deg(q) -> float:
 def fly_in_process(name: str, frame_rate_hz: int):
     airframe = load_airframe(resolve_airframe_path(name))
     plant = Plant(airframe)
+    plant.warm_up()
     link = ArduPilotJsonLink(airframe, port=0, idle_timeout_s=5.0)
     log, failure = [], []
 

@@ -37,6 +37,7 @@ def daemon(name: str, speed=None, **link_kw):
     airframe = load_airframe(resolve_airframe_path(name))
     home = Home()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
+    plant.warm_up()
     kw = dict(port=0, home=home, sensor_config=SENSORS, log=lambda s: None)
     kw.update(link_kw)
     link = Px4Link(airframe, **kw)
