@@ -105,7 +105,7 @@ def pwm_ripple_loss(duty, v_dd, coef):
     coef (V d (1 - d))^2, coef = ripple_coefficient(R_r, L, f_pwm); R_r is the effective
     resistance at the PWM frequency (copper with skin and proximity effect, and the eddy-current
     and hysteresis losses of the ripple flux in laminations and magnets referred to the winding),
-    well above the DC value, and fitted (tools/calibrate_thrust_stand.py). Not in seed 1.
+    well above the DC value, and fitted (`sitl calibrate`, calibrate.py). Not in seed 1.
     """
     ripple = v_dd * duty * (1.0 - duty)
     return coef * ripple * ripple

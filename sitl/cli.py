@@ -286,6 +286,14 @@ def add_thrust_stand(sub) -> None:
     p.set_defaults(func=cmd_thrust_stand)
 
 
+# --- sitl calibrate (an airframe from thrust-stand files, calibrate.py) ----------------------------
+def add_calibrate(sub) -> None:
+    from .calibrate import add_arguments, run_command
+    p = sub.add_parser("calibrate", help="motor, ESC and propeller of an airframe fitted to thrust-stand CSV files")
+    add_arguments(p)
+    p.set_defaults(func=run_command)
+
+
 # --- sitl plot / sitl params (truth logs, sim parameters: sitl/plot.py, sitl/sim_params.py) ------------
 def cmd_plot(args) -> int:
     from .plot import plot_log
@@ -337,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
         add(sub)
     for add in (add_plot, add_params):
         add(sub)
+    add_calibrate(sub)
     return parser
 
 

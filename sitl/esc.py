@@ -5,7 +5,7 @@ Throttle map (a calibrated ESC, as BLHeli/AM32 after throttle-range calibration)
 - above it the duty follows a curve of CURVE_POINTS values at evenly spaced throttles from the
   dead band (curve[0], the start-up/idle duty real ESCs hold) to 1 (curve[-1], their duty limit),
   linearly interpolated. A linear map is the curve from min_duty to max_duty; a measured ESC
-  gives its own (tools/calibrate_thrust_stand.py).
+  gives its own (`sitl calibrate`, calibrate.py).
 - optional ramp: the duty moves towards that target at most duty_slew_per_s (0 = no ramp).
 Commutation uses the rotor's electrical angle (an ideal position sensor; a sensorless ESC's
 zero-crossing detection is not modelled), advanced by timing_advance_rad.

@@ -8,14 +8,12 @@ battery, at its initial state for each point (``use_battery``).
 Each point integrates the drive chain in steps of ``STEP_S`` until the rotor speed settles
 (relative change below ``SETTLE`` over ``SETTLE_WINDOW_S``) and reports the means over that last
 window. Powers: electrical = bus voltage x DC current; shaft = M_S w; efficiency = shaft /
-electrical. Also here: the reader of RCbenchmark CSV sweeps (the measured data the model is
-calibrated against, tools/calibrate_thrust_stand.py).
+electrical. Also here: steady_motor, the averaged level's steady state at a fixed duty, which
+`sitl calibrate` (calibrate.py) fits to measured stand files (read by stand_csv.py).
 """
 from __future__ import annotations
 
-import csv
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -141,18 +139,3 @@ def _sector_current(p, duty, voltage_v, w):
     i_t, sq, _ = propulsion.sector_average(duty, voltage_v, e, p[propulsion.R_PH], p[propulsion.L_PH], t_s, 0.0,
                                            200)
     return i_t, sq
-
-
-def read_rcbenchmark_csv(path: str | Path) -> list[dict]:
-    """Rows of an RCbenchmark 1520 sweep: esc_us, throttle = (us - 1000) / 1000, thrust_n, voltage_v,
-    current_a, rpm (from the electrical speed column). UTF-8 with BOM, 'us' written as the micro sign."""
-    rows = []
-    with open(path, encoding="utf-8-sig", newline="") as f:
-        for rec in csv.DictReader(f):
-            key = {k.strip().replace("\u00b5", "u").replace("\u03bc", "u"): v for k, v in rec.items() if k}
-            us = float(key["ESC signal (us)"])
-            rows.append({"esc_us": us, "throttle": (us - 1000.0) / 1000.0,
-                         "thrust_n": float(key["Thrust (gf)"]) * STANDARD_GRAVITY_M_S2 / 1000.0,
-                         "voltage_v": float(key["Voltage (V)"]), "current_a": float(key["Current (A)"]),
-                         "rpm": float(key["Motor Electrical Speed (RPM)"])})
-    return rows

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sitl.airframe import load_airframe, resolve_airframe_path
-from sitl.thrust_stand import COLUMNS, parse_throttle_range, read_rcbenchmark_csv, run_thrust_stand
+from sitl.stand_csv import read_stand_csv
+from sitl.thrust_stand import COLUMNS, parse_throttle_range, run_thrust_stand
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "thrust_stand" / "a1_11.csv"
 pytestmark = pytest.mark.skipif(not DATA.exists(), reason="shared measured data not present")
@@ -17,9 +18,9 @@ pytestmark = pytest.mark.skipif(not DATA.exists(), reason="shared measured data 
 
 @pytest.fixture(scope="module")
 def measured():
-    rows = read_rcbenchmark_csv(DATA)
-    assert len(rows) == 11 and rows[0]["esc_us"] == 1050 and rows[-1]["esc_us"] == 2000
-    return [r for r in rows if r["esc_us"] not in (1905, 2000)]     # the supply's current limit
+    f = read_stand_csv(DATA)
+    assert [r["esc_us"] for r, _ in f.dropped] == [1905, 2000]      # the supply's current limit
+    return f.rows
 
 
 @pytest.mark.parametrize("fidelity", ["averaged", "switching"])
@@ -29,27 +30,24 @@ def test_stand_reproduces_a1_11(measured, fidelity):
         sim = run_thrust_stand(a, [r["throttle"]], voltage_v=r["voltage_v"], fidelity=fidelity)[0]
         assert sim["rpm"] == pytest.approx(r["rpm"], rel=0.05)
         assert sim["current_a"] == pytest.approx(r["current_a"], rel=0.10)
-        assert sim["thrust_n"] == pytest.approx(r["thrust_n"], rel=0.10)
+        if r["thrust_n"] > 0.2:       # above the load cell's noise floor (about 20 gf)
+            assert sim["thrust_n"] == pytest.approx(r["thrust_n"], rel=0.10)
         assert sim["voltage_v"] == pytest.approx(r["voltage_v"], rel=1e-6)
 
 
-# The same motor and propeller at about 7.3 V (2S), embedded in the calibration tool (A1_7:
-# StrawsonDesign/motor_propeller_testing, modifieddata/a1_7.csv, MIT licence; not in ../shared/data).
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from calibrate_thrust_stand import A1_7  # noqa: E402
-
-
 def test_stand_reproduces_a1_7():
-    """The 2S sweep of the same motor and propeller (fitted with a1_11: the voltage-dependent PWM
-    ripple loss is identified only across voltages; the held-out checks are other propellers',
-    tests/test_calibration.py): speed, current and thrust at every point."""
+    """The 2S sweep of the same motor and propeller (fitted with a1_11 by `sitl calibrate`; the
+    held-out checks are the other propellers', tests/test_calibration.py): speed, current and thrust
+    at every point the motor turned."""
     a = load_airframe(resolve_airframe_path("quad_x_5inch"))
-    for us, gf, volts, amps, rpm in A1_7:
-        sim = run_thrust_stand(a, [(us - 1000) / 1000], voltage_v=volts, fidelity="averaged")[0]
-        assert sim["rpm"] == pytest.approx(rpm, rel=0.05)
-        assert sim["current_a"] == pytest.approx(amps, rel=0.10)
-        if gf > 20.0:       # above the load cell's noise floor
-            assert sim["thrust_gf"] == pytest.approx(gf, rel=0.10)
+    f = read_stand_csv(DATA.with_name("a1_7.csv"))
+    assert len(f.rows) == 10
+    for r in f.rows:
+        sim = run_thrust_stand(a, [r["throttle"]], voltage_v=r["voltage_v"], fidelity="averaged")[0]
+        assert sim["rpm"] == pytest.approx(r["rpm"], rel=0.05)
+        assert sim["current_a"] == pytest.approx(r["current_a"], rel=0.10)
+        if r["thrust_n"] > 0.2:       # above the load cell's noise floor
+            assert sim["thrust_n"] == pytest.approx(r["thrust_n"], rel=0.10)
 
 
 def test_stand_outputs_are_consistent():
