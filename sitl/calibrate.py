@@ -208,7 +208,6 @@ class Calibration:
     status: dict                 # name -> "fitted" or why it is not identifiable / held
     laws: dict                   # propeller key -> PropellerLaw
     files: list                  # [(StandFile, propeller key)]
-    bounds: tuple
     rms_residual_pct: float
     assumed: dict = field(default_factory=dict)
 
@@ -283,7 +282,6 @@ def _fit(files, rig: Rig, propeller_of: list[str], hold: dict, why) -> Calibrati
     p_top = fastest["voltage_v"] * fastest["current_a"] * ASSUMED["loss_power_limit"]
     i_min = min(r["current_a"] for r in all_rows)
     nk = len(DUTY_KNOTS)
-    kn = slice(5, 5 + nk)
     lower = np.r_[r_lo, 0.0, 0.0, 0.0, 0.0, np.zeros(nk)]
     upper = np.r_[r_hi, p_top / w_top, p_top / w_top ** 2, i_min, 100.0 * r_hi, np.ones(nk)]
     theta0 = np.r_[r_held, 0.1 * upper[1], 0.1 * upper[2], 0.2 * i_min, 0.0, _initial_knots(all_rows, rig, r_held)]
@@ -350,7 +348,7 @@ def _fit(files, rig: Rig, propeller_of: list[str], hold: dict, why) -> Calibrati
     for i, k in enumerate(cp_free):
         laws[k].cp = tuple(float(v) for v in cps[k])
         laws[k].cp_std = tuple(float(v) for v in sd_x[n_m + 2 * i:n_m + 2 * i + 2])
-    return Calibration(rig, theta, std, status, laws, list(zip(files, propeller_of)), (lower, upper),
+    return Calibration(rig, theta, std, status, laws, list(zip(files, propeller_of)),
                        float(np.sqrt(np.mean(fun ** 2))) * ASSUMED["relative_sigma"] * 100.0,
                        {**ASSUMED, "r_range_ohm": (r_lo, r_hi), "r_if_unidentified_ohm": r_held})
 
