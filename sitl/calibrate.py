@@ -686,7 +686,7 @@ def plot(cal: Calibration, validation: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(3, 1, figsize=(7, 9), sharex=True)
     sets = [(f.path.name, row_table(cal, f.rows, cal.laws[key])) for f, key in cal.files]
-    sets += [(v["title"], v["points"]) for v in validation]
+    sets += [(v["label"], v["points"]) for v in validation]
     for (label, pts), color in zip(sets, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4):
         thr = [p["throttle"] for p in pts]
         for ax, (k, unit) in zip(axes, (("rpm", ""), ("current", "_a"), ("thrust", "_n"))):
@@ -751,15 +751,15 @@ def run_command(args) -> int:
     cal = calibrate(files, rig)
     law = cal.laws["propeller"]
     validation = [{"title": f"{f.path.name} predicted (same motor and propeller, not fitted)", "file": str(f.path),
-                   "points": row_table(cal, f.rows, law)} for f in same]
+                   "label": f"{f.path.name} (predicted)", "points": row_table(cal, f.rows, law)} for f in same]
     for group in others:
         other, fit_pts, checks = validate_other_propeller(cal, group[0], group[1:])
         ol = other.laws["propeller"]
         validation.append({"title": f"{group[0].path.name}: other propeller refitted on it (C_T {ol.ct[0]:.4f}, C_P "
                                     f"{ol.cp[0]:.4f}), motor and ESC kept", "file": str(group[0].path),
-                           "points": fit_pts, "refit": True})
+                           "label": f"{group[0].path.name} (propeller refitted)", "points": fit_pts, "refit": True})
         validation += [{"title": f"{f.path.name} predicted (that propeller, this motor)", "file": str(f.path),
-                        "points": pts} for f, pts in zip(group[1:], checks)]
+                        "label": f"{f.path.name} (predicted)", "points": pts} for f, pts in zip(group[1:], checks)]
     out = Path(args.out)
     command = "sitl calibrate " + " ".join(shlex.quote(a) for a in sys.argv[sys.argv.index("calibrate") + 1:]) \
         if "calibrate" in sys.argv else "sitl calibrate (called from Python)"

@@ -118,8 +118,10 @@ def _map_columns(fieldnames: list[str], path: Path) -> tuple[str, dict, dict]:
                 mapping[q], factors[q] = c, 1.0
         fmt = "rcbenchmark"
         need = [("esc_us",), ("thrust_n",), ("voltage_v",), ("current_a",), ("rpm_electrical", "rpm_optical", "rpm")]
-    missing = [" or ".join(PLAIN_COLUMNS.get(q, q) if fmt == "rcbenchmark" else q for q in alt)
-               for alt in need if not any(q in mapping for q in alt)]
+    shown = {"esc_us": "ESC signal (µs)", "thrust_n": "Thrust (gf, kgf or N)", "voltage_v": "Voltage (V)",
+             "current_a": "Current (A)", "rpm_electrical": "Motor Electrical Speed (RPM)",
+             "rpm_optical": "Motor Optical Speed (RPM)", "rpm": "RPM"} if fmt == "rcbenchmark" else {}
+    missing = [" or ".join(shown.get(q, q) for q in alt) for alt in need if not any(q in mapping for q in alt)]
     if missing:
         raise StandCsvError(f"{path}: not a thrust-stand CSV: no column for {', '.join(missing)} (header: "
                             f"{', '.join(f for f in fieldnames if f)}); an RCbenchmark/Tyto export or the plain "

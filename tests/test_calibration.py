@@ -80,7 +80,7 @@ def test_reader_converts_each_export_to_si(tmp_path):
 def test_reader_names_what_is_missing(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("Time (s),ESC signal (µs),Thrust (gf),Voltage (V)\n0,1500,100,11\n", encoding="utf-8")
-    with pytest.raises(StandCsvError, match=r"bad.csv.*current \(a\)"):
+    with pytest.raises(StandCsvError, match=r"bad.csv: not a thrust-stand CSV: no column for Current \(A\), Motor"):
         read_stand_csv(bad)
     odd = tmp_path / "odd.csv"
     odd.write_text(HEADER_1520.replace("Thrust (gf)", "Thrust (stone)") + "\n", encoding="utf-8")
