@@ -54,6 +54,7 @@ from sitl.types import ActuatorCommands, Truth  # noqa: E402
 
 TCP_BASE_PORT = 4560
 UDP_BASE_PORT = 14560
+MAX_INSTANCE = 100
 DEFAULT_STEP_US = 4000                       # 250 Hz, IMU_INTEG_RATE 250 (§1.4)
 SIM_SYSID, SIM_COMPID = 1, 200               # what Gazebo packs with; PX4 does not check (§1.2)
 
@@ -369,8 +370,8 @@ class Px4Link:
                  port: int | None = None, home: Home | None = None, sensor_config: SensorConfig = SensorConfig(),
                  step_us: int = DEFAULT_STEP_US, lockstep_timeout_s: float = 0.05,
                  utc_start_us: int | None = None, battery_port: int | None = None, log=print):
-        if not 0 <= instance <= 100:
-            raise ValueError(f"instance {instance}: expected 0..100")
+        if not 0 <= instance <= MAX_INSTANCE:
+            raise ValueError(f"instance {instance}: expected 0..{MAX_INSTANCE}")
         if step_us <= 0:
             raise ValueError(f"step_us {step_us}: expected a positive number of microseconds")
         if "px4" not in airframe.sections:

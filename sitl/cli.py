@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 
+from . import options
 from .airframe import AirframeError, load_airframe, resolve_airframe_path
 from .atmosphere import STANDARD_GRAVITY_M_S2
 
@@ -93,7 +94,8 @@ def cmd_trim(args) -> int:
 def add_trim(sub) -> None:
     p = sub.add_parser("trim", help="hover equilibrium and its eigenvalues")
     _airframe_arg(p)
-    p.add_argument("--fidelity", default=None, help="propulsion level for the throttles (default: the airframe's)")
+    p.add_argument("--fidelity", default=None, choices=("first_order", "averaged", "switching"),
+                   help="propulsion level for the throttles (default: the airframe's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_trim)
 
@@ -126,9 +128,10 @@ def cmd_bench(args) -> int:
 def add_bench(sub) -> None:
     p = sub.add_parser("bench", help="steps/s and real-time factor of each airframe and fidelity")
     p.add_argument("--airframe", action="append", help="only these (repeatable); default: every shipped airframe")
-    p.add_argument("--seconds", type=float, default=1.0, help="time spent per measurement")
+    p.add_argument("--seconds", type=options.ranged_float(0.001, 3600.0, "seconds"), default=1.0,
+                   help="time spent per measurement")
     p.add_argument("--no-lockstep", action="store_true", help="leave out the PX4 lockstep round trip")
-    p.add_argument("--lockstep-steps", type=int, default=3000, metavar="N",
+    p.add_argument("--lockstep-steps", type=options.ranged_int(1, 10 ** 7, "a step count"), default=3000, metavar="N",
                    help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
@@ -179,8 +182,14 @@ def add_ardupilot_params(sub) -> None:
 # --- sitl run / demo / px4-airframe (PX4 link, sitl/daemon.py) ---------------------------------
 def cmd_run(args) -> int:
     from .daemon import run_command
+    from .options import check_instance_ports
     if args.count > 1:
         from .fleet import run_fleet
+        try:
+            check_instance_ports(args.autopilot, args.instance, args.count, args.udp)
+        except ValueError as e:
+            print(f"sitl run: {e}", file=sys.stderr)
+            return 2
         return run_fleet(sys.argv[sys.argv.index("run") + 1:], args.instance, args.count)
     return run_command(args)
 
@@ -189,8 +198,8 @@ def add_run(sub) -> None:
     from .daemon import add_run_arguments
     p = sub.add_parser("run", help="the simulator daemon: serve PX4 (TCP 4560+N) or ArduPilot (JSON)")
     add_run_arguments(p)
-    p.add_argument("--count", type=int, default=1,
-                   help="start this many vehicles, instances N, N+1, ... (one process each; sitl/fleet.py)")
+    p.add_argument("--count", type=options.count, default=1,
+                   help=f"1..{options.COUNT_MAX}: start this many vehicles, instances N, N+1, ... (one process each; sitl/fleet.py)")
     p.set_defaults(func=cmd_run)
 
 
@@ -213,7 +222,8 @@ def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="fly take-off, hover, yaw, square, land against a built-in PX4 stand-in")
     _airframe_arg(p)
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=1.0, help="speed factor against the wall clock (default 1)")
+    pace.add_argument("--speed", type=options.speed, default=1.0,
+                      help=f"speed factor against the wall clock, {options.SPEED_MIN:g}..{options.SPEED_MAX:g} (default 1)")
     pace.add_argument("--fast", action="store_true", help="as fast as the controller answers")
     p.add_argument("--json", action="store_true")
     from .monitoring import add_monitoring_arguments
@@ -274,9 +284,10 @@ def cmd_thrust_stand(args) -> int:
 def add_thrust_stand(sub) -> None:
     p = sub.add_parser("thrust-stand", help="one rotor to steady state at each throttle: rpm, thrust, current, power")
     _airframe_arg(p)
-    p.add_argument("--rotor", type=int, default=0, help="rotor index in the airframe file (default 0)")
+    p.add_argument("--rotor", type=options.ranged_int(0, None, "a rotor index"), default=0,
+                   help="rotor index in the airframe file (default 0)")
     supply = p.add_mutually_exclusive_group()
-    supply.add_argument("--voltage", type=float, help="stiff bench supply of this voltage (default: the battery)")
+    supply.add_argument("--voltage", type=options.ranged_float(0.0, 1000.0, "volts", low_open=True), help="stiff bench supply of this voltage (default: the battery)")
     supply.add_argument("--battery", action="store_true", help="the airframe's battery at its initial state")
     p.add_argument("--throttle", default="0.1:1.0:0.1", help="START:STOP:STEP or one value (default 0.1:1.0:0.1)")
     p.add_argument("--fidelity", choices=("first_order", "averaged", "switching"), help="default: the airframe's")
@@ -347,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     except AirframeError as e:
         print(e, file=sys.stderr)
         return 1
+    except (ValueError, OSError) as e:      # bad input found past the parser: a message, never a traceback
+        print(f"sitl {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from sitl import options
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
 
 
@@ -35,23 +36,21 @@ def speed_from_env(env=None) -> float:
         value = float(raw)
     except ValueError:
         raise ValueError(f"PX4_SIM_SPEED_FACTOR={raw!r}: expected a positive number") from None
-    check_speed(value, "PX4_SIM_SPEED_FACTOR")
+    options.check_speed(value, "PX4_SIM_SPEED_FACTOR")
     return value
 
 
-def check_speed(value: float, name: str = "--speed") -> None:
-    if not (value > 0 and value < 1e4):
-        raise ValueError(f"{name} {value!r}: expected a positive speed factor below 10000")
-
-
 class Pacer:
-    """Keeps sim time at ``speed`` times the wall clock (``speed=None``: no pacing)."""
+    """Keeps sim time at ``speed`` times the wall clock (``speed=None``: no pacing). A sleep is cut
+    into slices of at most SLICE_S and ends early once ``stop`` (a threading.Event) is set."""
 
     MAX_LAG_S = 0.5      # further behind than this: re-anchor instead of running flat out to catch up
+    SLICE_S = 0.1
 
-    def __init__(self, speed: float | None, clock=time.monotonic, sleep=time.sleep):
+    def __init__(self, speed: float | None, clock=time.monotonic, stop: threading.Event | None = None):
         self.speed = speed
-        self.clock, self.sleep = clock, sleep
+        self.clock = clock
+        self.stop = threading.Event() if stop is None else stop
         self._anchor: tuple[float, int, float | None] | None = None
         self.overruns = 0
 
@@ -65,12 +64,14 @@ class Pacer:
             self._anchor = (now, sim_us, speed)
             return
         wall0, sim0, _ = self._anchor
-        delay = wall0 + (sim_us - sim0) * 1e-6 / speed - now
-        if delay > 0:
-            self.sleep(delay)
-        elif delay < -self.MAX_LAG_S:
+        due = wall0 + (sim_us - sim0) * 1e-6 / speed
+        delay = due - now
+        if delay < -self.MAX_LAG_S:
             self.overruns += 1
             self._anchor = (now, sim_us, speed)
+        while delay > 0 and not self.stop.is_set():
+            self.stop.wait(min(delay, self.SLICE_S))
+            delay = due - self.clock()
 
 
 @dataclass
@@ -137,62 +138,88 @@ def make_link(autopilot: str, airframe, *, instance: int = 0, udp: bool = False,
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--airframe", required=True, help="airframe file or shipped name (tricopter, quad_x, ...)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--instance", type=int, default=0, help="vehicle instance N: TCP 4560+N (PX4), UDP 9002+10N (AP)")
+    p.add_argument("--instance", type=options.instance, default=0,
+                   help="vehicle instance N: TCP 4560+N (PX4), UDP 9002+10N (AP)")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=None,
-                      help="speed factor against the wall clock (default PX4_SIM_SPEED_FACTOR or 1)")
+    pace.add_argument("--speed", type=options.speed, default=None,
+                      help=f"speed factor against the wall clock, {options.SPEED_MIN:g}..{options.SPEED_MAX:g} "
+                           "(default PX4_SIM_SPEED_FACTOR or 1)")
     pace.add_argument("--fast", action="store_true", help="no pacing: as fast as the autopilot answers")
     p.add_argument("--udp", action="store_true",
                    help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
     p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
-    p.add_argument("--px4-battery-port", type=int, default=None, metavar="PORT",
+    p.add_argument("--px4-battery-port", type=options.port, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
     from sitl.monitoring import add_monitoring_arguments
     add_monitoring_arguments(p)
 
 
+class StopRequested(BaseException):
+    """SIGINT/SIGTERM before the loop runs (a BaseException, as KeyboardInterrupt: nothing catches it
+    on the way out of a compile or a bind)."""
+
+
+def _stop_on_signals(stop: threading.Event, on_stop) -> None:
+    """Install the SIGINT/SIGTERM handlers of ``sitl run``: set ``stop`` and call ``on_stop()`` (which
+    closes the link, so a blocked ``next_step`` returns None within its poll interval)."""
+    def handler(signum, frame):
+        stop.set()
+        on_stop(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
 def run_command(args: argparse.Namespace) -> int:
-    """``sitl run``: serve one autopilot until interrupted. Returns the exit code."""
+    """``sitl run``: serve one autopilot until interrupted. Returns the exit code. A stop signal ends
+    it within a second in every state: start-up (compile, bind), waiting for the autopilot, lockstep
+    wait, pacing sleep."""
     from sitl.plant import Plant
     from sitl.sensors import Home
 
+    stop = threading.Event()
+    opened: dict = {}
+
+    def on_stop(signum):
+        if "link" not in opened:              # still starting up: unwind from wherever we are
+            raise StopRequested(signum)
+        opened["link"].close()
+
+    _stop_on_signals(stop, on_stop)
     try:
-        airframe = load_airframe(resolve_airframe_path(args.airframe))
-        speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
-        if speed is not None:
-            check_speed(speed)
-        home = Home.from_env()
-        plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-        plant.warm_up()
-        kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
-        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
-        from sitl.monitoring import attach_monitoring
         try:
-            monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
-        except Exception:
+            options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
+            airframe = load_airframe(resolve_airframe_path(args.airframe))
+            speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
+            home = Home.from_env()
+            plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+            plant.warm_up()
+            kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
+            link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+            from sitl.monitoring import attach_monitoring
+            try:
+                monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
+            except BaseException:
+                link.close()
+                raise
+        except (AirframeError, ValueError, OSError) as e:
+            print(f"sitl run: {e}", file=sys.stderr)
+            return 2
+        opened["link"] = link          # from here a stop signal closes the link instead
+        if stop.is_set():
             link.close()
-            raise
-    except (AirframeError, ValueError, OSError) as e:
-        print(f"sitl run: {e}", file=sys.stderr)
-        return 2
+    except StopRequested as e:
+        _log(f"stopped by {signal.Signals(e.args[0]).name} during start-up")
+        return 0
     pace = ("paced by the autopilot" if link.paces_itself else
             "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
-    # the handler first: whoever reads 'listening on' may stop us at once
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-        link.close()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, _stop)
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
          f"{getattr(link, 'endpoint', '?')}")
     host, port = monitoring.monitor.endpoint
     _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
          f"truth log: {monitoring.log_dir or 'off'}")
     try:
-        stats = run_loop(plant, link, Pacer(speed), on_step=monitoring, clock=time.thread_time)
+        stats = run_loop(plant, link, Pacer(speed, stop=stop), on_step=monitoring, clock=time.thread_time)
     except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
         if stop.is_set():
             return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 
+from . import options
 from .battery import S_ENERGY
 from .scenario import ScenarioPlayer, load_scenario
 from .sim_params import build_table, parse_assignment
@@ -25,10 +26,10 @@ DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``sitl run`` and ``sitl demo`` for monitoring, parameters, scenario and logs."""
     g = p.add_argument_group("monitoring, sim parameters and logs")
-    g.add_argument("--monitor-port", type=int, default=None,
+    g.add_argument("--monitor-port", type=options.port_or_zero, default=None,
                    help="UDP port of the monitoring MAVLink system (default 15600 + instance; 0: any free port)")
     g.add_argument("--monitor-host", default="127.0.0.1", help="address it binds (default 127.0.0.1)")
-    g.add_argument("--sysid", type=int, default=None, help="its MAVLink system id (default 200 + instance)")
+    g.add_argument("--sysid", type=options.ranged_int(1, 254, "a MAVLink system id"), default=None, help="its MAVLink system id (default 200 + instance)")
     g.add_argument("--monitor-out", action="append", default=[], metavar="HOST:PORT",
                    help="also stream to this address, e.g. 127.0.0.1:14550 for QGroundControl (repeatable)")
     g.add_argument("--monitor-rate", action="append", default=[], metavar="MESSAGE=HZ",
@@ -39,7 +40,7 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log-dir", default=DEFAULT_LOG_BASE,
                    help=f"write the truth log of this run into a new directory under this one (default {DEFAULT_LOG_BASE})")
     g.add_argument("--no-log", action="store_true", help="write no truth log")
-    g.add_argument("--log-rate", type=float, default=50.0, help="truth.csv rows per second of sim time (0: every step)")
+    g.add_argument("--log-rate", type=options.ranged_float(0.0, 100000.0, "a rate in Hz"), default=50.0, help="truth.csv rows per second of sim time (0: every step)")
 
 
 def _address(text: str) -> tuple[str, int]:
