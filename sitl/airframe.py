@@ -66,6 +66,8 @@ class Key:
         return what
 
 
+MAX_CONTACT_POINTS = 32
+
 # Sections that appear once (TOML tables) and sections that repeat (arrays of tables).
 # A section absent from an airframe is allowed only if it is listed in OPTIONAL_SECTIONS.
 SCHEMA: dict[str, dict[str, Key]] = {
@@ -182,7 +184,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "source": Key("str", required=False, default="", doc="where the numbers come from"),
     },
     "landing_gear": {
-        "contact_points_m": Key("points", doc="FRD body positions of the feet"),
+        "contact_points_m": Key("points", low=-10.0, high=10.0,
+                                doc=f"FRD body positions of the feet, 3 to {MAX_CONTACT_POINTS}, around the CoG"),
         "stiffness_n_m": Key("float", low=1.0, high=1e6),
         "damping_n_s_m": Key("float", low=0.0, high=1e5),
         "friction_coefficient": Key("float", low=0.0, high=5.0),
@@ -265,6 +268,8 @@ def _check_value(key: Key, value: Any) -> str | None:
                 or not all(isinstance(p, list) and len(p) == 3 and all(number_ok(v) for v in p)
                            for p in value)):
             return "got something else"
+        if not all(in_range(v) for p in value for v in p):
+            return "a coordinate out of range"
     return None
 
 
@@ -416,10 +421,55 @@ def _cross_checks(sec: dict, problems: list[str]) -> None:
     n_rotor, n_servo = len(sec.get("rotor", [])), len(sec.get("servo", []))
     for ap in ("px4", "ardupilot"):
         if ap in sec:
-            if len(sec[ap].get("motor_channels", [])) != n_rotor:
+            motors, servos = list(sec[ap].get("motor_channels", [])), list(sec[ap].get("servo_channels", []))
+            if len(motors) != n_rotor:
                 problems.append(f"{ap}.motor_channels: expected {n_rotor} channels (one per [[rotor]])")
-            if len(sec[ap].get("servo_channels", [])) != n_servo:
+            if len(servos) != n_servo:
                 problems.append(f"{ap}.servo_channels: expected {n_servo} channels (one per [[servo]])")
+            twice = sorted({c for c in motors + servos if (motors + servos).count(c) > 1})
+            if twice:
+                problems.append(f"{ap}.motor_channels / servo_channels: expected every output channel once, "
+                                f"got {twice} more than once (one output cannot drive two actuators)")
+    if "landing_gear" in sec:
+        _check_support(sec["landing_gear"].get("contact_points_m"), problems)
+
+
+def _check_support(points, problems: list[str]) -> None:
+    """The feet must be 3..MAX_CONTACT_POINTS and surround the CoG: else the gear has no static
+    equilibrium (sitl/plant.py ground_equilibrium) and the vehicle cannot stand on the ground."""
+    if points is None:
+        return
+    where = "landing_gear.contact_points_m"
+    if not 3 <= len(points) <= MAX_CONTACT_POINTS:
+        problems.append(f"{where}: expected 3 to {MAX_CONTACT_POINTS} feet, got {len(points)}")
+        return
+    hull = _convex_hull([(float(p[0]), float(p[1])) for p in points])
+    margin = 1e-3                   # m: the CoG this far inside every edge
+    inside = len(hull) >= 3 and all(
+        (bx - ax) * (0.0 - ay) - (by - ay) * (0.0 - ax) > margin * math.hypot(bx - ax, by - ay)
+        for (ax, ay), (bx, by) in zip(hull, hull[1:] + hull[:1]))
+    if not inside:
+        problems.append(f"{where}: expected feet whose footprint (x, y) surrounds the CoG (0, 0) by at least "
+                        f"{margin * 1e3:g} mm, else the vehicle has no static equilibrium on the ground")
+
+
+def _convex_hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Counter-clockwise convex hull (Andrew's monotone chain), collinear points dropped."""
+    pts = sorted(set(points))
+    if len(pts) < 3:
+        return pts
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list = []
+    upper: list = []
+    for chain, seq in ((lower, pts), (upper, reversed(pts))):
+        for p in seq:
+            while len(chain) >= 2 and cross(chain[-2], chain[-1], p) <= 0:
+                chain.pop()
+            chain.append(p)
+    return lower[:-1] + upper[:-1]
 
 
 def parse_airframe(data: dict, path: str | Path = "<airframe>") -> Airframe:
@@ -465,16 +515,43 @@ def parse_airframe(data: dict, path: str | Path = "<airframe>") -> Airframe:
                     inertia_kg_m2=inertia, rotors=tuple(rotors), servos=servos, sections=_freeze(sec))
 
 
+MAX_FILE_BYTES = 4 << 20          # an airframe or scenario file is a few kB; /dev/zero is not one
+
+
+def read_text_file(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """The UTF-8 text of a small regular file; OSError or ValueError with a message that says what
+    is wrong (not a regular file, too large, not UTF-8, unreadable) without the path (the caller
+    names the file)."""
+    import os
+    import stat
+    with open(path, "rb") as f:          # FileNotFoundError, PermissionError, IsADirectoryError
+        mode = os.fstat(f.fileno()).st_mode
+        if not stat.S_ISREG(mode):
+            raise ValueError("not a regular file" + (" (a directory)" if stat.S_ISDIR(mode) else
+                                                     " (a device, pipe or socket)"))
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ValueError(f"larger than {max_bytes} bytes: not an airframe or scenario file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        raise ValueError(f"not UTF-8 text: byte 0x{data[e.start]:02x} on line {line}") from None
+
+
 def load_airframe(path: str | Path) -> Airframe:
     """Read and validate an airframe file; raises AirframeError listing every problem."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
+        data = tomllib.loads(read_text_file(path))
     except FileNotFoundError:
         raise AirframeError(path, ["file not found"]) from None
+    except OSError as e:
+        raise AirframeError(path, [f"cannot read it: {e.strerror or e}"]) from None
     except tomllib.TOMLDecodeError as e:
         raise AirframeError(path, [f"not valid TOML: {e}"]) from None
+    except ValueError as e:
+        raise AirframeError(path, [str(e)]) from None
     return parse_airframe(data, path)
 
 

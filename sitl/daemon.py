@@ -159,24 +159,21 @@ class StopRequested(BaseException):
     on the way out of a compile or a bind)."""
 
 
-def _stop_on_signals(stop: threading.Event, on_stop) -> None:
+def _stop_on_signals(stop: threading.Event, on_stop) -> dict:
     """Install the SIGINT/SIGTERM handlers of ``sitl run``: set ``stop`` and call ``on_stop()`` (which
-    closes the link, so a blocked ``next_step`` returns None within its poll interval)."""
+    closes the link, so a blocked ``next_step`` returns None within its poll interval). Returns the
+    handlers they replace."""
     def handler(signum, frame):
         stop.set()
         on_stop(signum)
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, handler)
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 def run_command(args: argparse.Namespace) -> int:
     """``sitl run``: serve one autopilot until interrupted. Returns the exit code. A stop signal ends
     it within a second in every state: start-up (compile, bind), waiting for the autopilot, lockstep
     wait, pacing sleep."""
-    from sitl.plant import Plant
-    from sitl.sensors import Home
-
     stop = threading.Event()
     opened: dict = {}
 
@@ -185,7 +182,18 @@ def run_command(args: argparse.Namespace) -> int:
             raise StopRequested(signum)
         opened["link"].close()
 
-    _stop_on_signals(stop, on_stop)
+    previous = _stop_on_signals(stop, on_stop)
+    try:
+        return _serve(args, stop, opened)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
+    from sitl.plant import Plant
+    from sitl.sensors import Home
+
     try:
         try:
             options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.optimize import fsolve
 
 from . import kernel, propulsion
-from .airframe import Airframe
+from .airframe import Airframe, AirframeError
 from .atmosphere import STANDARD_GRAVITY_M_S2
 from .frame import build_rotor_params
 from .faults import PlantFaults
@@ -126,7 +126,10 @@ class Plant:
         self.propulsion = propulsion.build_propulsion(airframe, self.fidelity)
         self.n_rotors = len(airframe.rotors)
         self.n_servos = len(airframe.servos)
-        self._rest_state = ground_equilibrium(self.params, state_size(airframe))
+        try:
+            self._rest_state = ground_equilibrium(self.params, state_size(airframe))
+        except ValueError as e:          # the file's name with it: `sitl run` says which file
+            raise AirframeError(airframe.path, [str(e)]) from None
         self.wind_ned = np.zeros(3)
         self._prop_out = np.zeros(2 * self.n_rotors + 4)
         self._accel = np.zeros(3)

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from .airframe import read_text_file
 from .sim_params import ParamError, ParamTable, parse_assignment
 
 
@@ -67,9 +68,11 @@ def parse_scenario(text: str, source: str, table: ParamTable) -> list[Event]:
 def load_scenario(path, table: ParamTable) -> list[Event]:
     p = Path(path)
     try:
-        text = p.read_text()
+        text = read_text_file(p)
     except OSError as e:
-        raise ScenarioError(f"{p}: cannot read the scenario file: {e.strerror}") from None
+        raise ScenarioError(f"{p}: cannot read the scenario file: {e.strerror or e}") from None
+    except ValueError as e:
+        raise ScenarioError(f"{p}: cannot read the scenario file: {e}") from None
     return parse_scenario(text, str(p), table)
 
 

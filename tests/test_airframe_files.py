@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -67,3 +68,73 @@ def test_broken_toml_is_reported_with_the_file(tmp_path):
     with pytest.raises(AirframeError, match="not valid TOML") as e:
         load_airframe(path)
     assert str(path) in str(e.value)
+
+
+# --- files that are not airframe files, and airframes that cannot stand (issue 13 items 4, 5) -----
+def _bad_paths(tmp_path):
+    non_utf8 = tmp_path / "latin1.toml"
+    non_utf8.write_bytes('[airframe]\nname = "quad\xe9"\n'.encode("latin-1"))
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    plain = tmp_path / "plain"
+    plain.write_text("x")
+    return {"not UTF-8 text: byte 0xe9 on line 2": non_utf8, "Is a directory": folder,
+            "not a regular file (a device": "/dev/zero", "file not found": tmp_path / "missing.toml",
+            "Not a directory": plain / "child.toml"}
+
+
+@pytest.mark.parametrize("command", [["airframe", "check"], ["run", "--airframe"], ["trim", "--airframe"],
+                                     ["params", "--airframe"], ["thrust-stand", "--airframe"],
+                                     ["px4-airframe"], ["ardupilot-params"]])
+def test_a_path_that_is_no_airframe_file_is_named_with_what_is_wrong(tmp_path, capsys, command):
+    """In-process main(): a message naming the file, exit 1 or 2, no traceback; /dev/zero
+    is not read (it would be read until memory runs out)."""
+    from sitl.cli import main
+    for what, path in _bad_paths(tmp_path).items():
+        code = main([*command, str(path)])
+        err = capsys.readouterr().err
+        assert code in (1, 2), (command, path, err)
+        assert f"{path}: 1 problem(s)" in err and what in err, err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a file without read permission")
+def test_an_unreadable_airframe_file_is_named(tmp_path):
+    path = tmp_path / "secret.toml"
+    path.write_text("[airframe]\n")
+    path.chmod(0)
+    with pytest.raises(AirframeError, match="cannot read it: Permission denied"):
+        load_airframe(path)
+
+
+def test_a_file_larger_than_the_cap_is_refused_unread(tmp_path):
+    from sitl.airframe import MAX_FILE_BYTES
+    path = tmp_path / "huge.toml"
+    path.write_text("# " + "x" * MAX_FILE_BYTES + "\n")
+    with pytest.raises(AirframeError, match=f"larger than {MAX_FILE_BYTES} bytes"):
+        load_airframe(path)
+
+
+@pytest.mark.parametrize("edit, problem", [
+    (lambda s: s.replace("motor_channels = [0, 1, 2, 3]", "motor_channels = [0, 0, 0, 0]"),
+     "px4.motor_channels / servo_channels: expected every output channel once, got [0]"),
+    (lambda s: s.replace("motor_channels = [4, 2, 1, 3]", "motor_channels = [4, 2, 3, 3]"),
+     "ardupilot.motor_channels / servo_channels: expected every output channel once, got [3]"),
+    (lambda s: s.replace("contact_points_m = [[0.15, 0.15, 0.15], [0.15, -0.15, 0.15], [-0.15, -0.15, 0.15], "
+                         "[-0.15, 0.15, 0.15]]", "contact_points_m = [" + ", ".join(["[0.1, 0.1, 0.15]"] * 100000) + "]"),
+     "landing_gear.contact_points_m: expected 3 to 32 feet, got 100000"),
+    (lambda s: s.replace("contact_points_m = [[0.15, 0.15, 0.15], [0.15, -0.15, 0.15], [-0.15, -0.15, 0.15], "
+                         "[-0.15, 0.15, 0.15]]", "contact_points_m = [[0.3, 0.1, 0.15], [0.3, -0.1, 0.15], "
+                         "[0.1, -0.1, 0.15], [0.1, 0.1, 0.15]]"),
+     "landing_gear.contact_points_m: expected feet whose footprint (x, y) surrounds the CoG"),
+])
+def test_check_refuses_what_run_cannot_fly_and_run_names_the_file(tmp_path, capsys, edit, problem):
+    """`sitl airframe check` runs every validation `sitl run` does: duplicate autopilot channels, a
+    landing gear without a static equilibrium (feet not around the CoG, 100,000 identical feet)."""
+    from sitl.cli import main
+    path = bad_copy(tmp_path, "quad_x", edit)
+    assert main(["airframe", "check", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert str(path) in err and problem in err, err
+    assert main(["run", "--airframe", str(path), "--monitor-port", "0", "--no-log"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and problem in err, err
