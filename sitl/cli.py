@@ -4,6 +4,12 @@ Machine-readable output (``--json``) is part of the interface: scripts and CI re
 """
 from __future__ import annotations
 
+if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+    import signal as _signal
+    import sys as _sys
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+
 import argparse
 import json
 import sys
@@ -352,15 +358,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The program (argv None: sys.argv) or an in-process call (tests)."""
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
     except AirframeError as e:
         print(e, file=sys.stderr)
-        return 1
+        code = 1
     except (ValueError, OSError) as e:      # bad input found past the parser: a message, never a traceback
         print(f"sitl {args.command}: {e}", file=sys.stderr)
-        return 2
+        code = 2
+    if argv is None and args.func is cmd_run:
+        from .daemon import exit_now
+        exit_now(code)
+    return code
 
 
 if __name__ == "__main__":

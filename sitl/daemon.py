@@ -14,6 +14,12 @@ own ``--speedup``, §2.4) is never slowed down.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+    import signal as _signal
+    import sys as _sys
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+
 import argparse
 import os
 import signal
@@ -326,6 +332,15 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     }
 
 
+def exit_now(code: int) -> None:
+    """End the daemon process once it has stopped and closed its link and logs: flush and leave
+    without the interpreter's teardown (unloading numba and LLVM takes 1-2 s on a loaded machine,
+    which a stop signal must not wait for)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def _log(text: str) -> None:
     print(f"sitl: {text}", flush=True)
 
@@ -337,4 +352,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

@@ -38,6 +38,47 @@ MONITOR_BASE_PORT = 15600
 ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0, 0.0)
 
 
+GCS_BASE_PORT, GCS_PORT_STEP = 14550, 10      # where the tests' autopilots send their GCS stream: 14550 + 10 N
+PX4_GCS_LOCAL_BASE = 18570                   # PX4's GCS link binds 18570 + N (px4-rc.mavlink)
+
+
+def instance_ports(autopilot: str, instance: int) -> list[int]:
+    """Every loopback port a test vehicle of this instance uses: the daemon's (sitl.options), the GCS
+    port 14550 + 10 N and, with PX4, its GCS link's 18570 + N."""
+    from sitl.options import instance_ports as daemon_ports
+    ports = [base + step * instance for base, step in daemon_ports(autopilot).values()]
+    ports.append(GCS_BASE_PORT + GCS_PORT_STEP * instance)
+    if autopilot == "px4":
+        ports.append(PX4_GCS_LOCAL_BASE + instance)
+    return ports
+
+
+def _free_now(port: int) -> bool:
+    import socket
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_instance(autopilot: str = "px4", count: int = 1, first: int = 1) -> int:
+    """An instance N >= first whose vehicles N .. N + count - 1 find every port free (instance_ports,
+    TCP and UDP): tests must not need a default port, where a running daemon or autopilot may sit.
+    Drawn at random, so that two test runs on one machine rarely draw the same one."""
+    import random
+    from sitl.options import max_instance
+    top = min(max_instance(autopilot), (65535 - GCS_BASE_PORT) // GCS_PORT_STEP) - count + 1
+    candidates = list(range(first, top + 1))
+    random.shuffle(candidates)
+    for n in candidates:
+        if all(_free_now(p) for k in range(count) for p in instance_ports(autopilot, n + k)):
+            return n
+    raise RuntimeError(f"no {autopilot} instance with all its ports free on 127.0.0.1")
+
+
 class _Process:
     """A subprocess whose output is kept (and echoed to a log file) by a reader thread."""
 
@@ -90,11 +131,12 @@ class _Managed:
     env: dict | None = None
     log_name = "process.log"
     ready_line: str | None = None       # wait for this line on entering
+    ready_timeout_s = 300.0             # a cold numba cache compiles for minutes on a loaded 2-core machine
 
     def __enter__(self):
         self._process = _Process(self.argv, cwd=self.workdir, env=self.env, log_path=self.workdir / self.log_name)
         if self.ready_line:
-            self._process.wait_for_line(self.ready_line, 120)
+            self._process.wait_for_line(self.ready_line, self.ready_timeout_s)
         return self
 
     def __exit__(self, *exc) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -23,6 +22,7 @@ from mavlink_bridge.fake_ardupilot import FakeArduPilot
 from sitl.airframe import load_airframe, resolve_airframe_path
 from sitl.ardupilot_params import parm_path, read_parm
 from sitl.daemon import Pacer, run_loop
+from sitl.flight_test import free_instance
 from sitl.plant import Plant
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -111,24 +111,13 @@ def ap_channel_of_first_motor(name: str) -> int:
     return load_airframe(resolve_airframe_path(name)).section("ardupilot")["motor_channels"][0]
 
 
-def free_instance() -> int:
-    for n in range(40, 400):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            try:
-                s.bind(("127.0.0.1", ardupilot_port(n)))
-            except OSError:
-                continue
-            return n
-    raise RuntimeError("no free UDP port 9002 + 10 N")
-
-
 def test_daemon_subprocess_flies_and_resets_when_arducopter_restarts():
     """`python -m sitl.daemon --autopilot ardupilot` as a real process: take-off and landing, then a
     restarted ArduCopter (new port, frame_count 0) gets a plant back at rest on the ground."""
-    n = free_instance()
+    n = free_instance("ardupilot")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "sitl.daemon", "--airframe", "quad_x", "--autopilot", "ardupilot",
-                             "--instance", str(n)], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             "--instance", str(n), "--no-log"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
         params = read_parm(parm_path(load_airframe(resolve_airframe_path("quad_x"))).read_text())

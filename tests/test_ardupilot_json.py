@@ -231,9 +231,11 @@ def test_link_is_an_autopilot_link_bound_to_loopback(link):
 
 
 def test_make_link_binds_9002_plus_10_n(tri):
-    lk = make_link(tri, instance=7)
+    from sitl.flight_test import free_instance
+    n = free_instance("ardupilot")
+    lk = make_link(tri, instance=n)
     try:
-        assert lk.address == ("127.0.0.1", 9072)
+        assert lk.address == ("127.0.0.1", 9002 + 10 * n)
     finally:
         lk.close()
 

@@ -16,9 +16,12 @@ def test_child_arguments_replace_count_and_instance():
 
 
 def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
+    from sitl.flight_test import free_instance
+    n = free_instance("ardupilot", count=2, first=1)
+    n = n if n % 55 < 54 else free_instance("ardupilot", count=2, first=55)   # sysids 200 + N, wrapping
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
-                          "--instance", "31", "--count", "2", "--no-log"], cwd=tmp_path, env=env,
+                          "--instance", str(n), "--count", "2", "--no-log"], cwd=tmp_path, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     try:
@@ -30,11 +33,12 @@ def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
             lines.append(line)
         listening = [line for line in lines if "listening on" in line]
         assert len(listening) == 2, "".join(lines)
-        assert any("udp:127.0.0.1:9312" in line for line in listening)
-        assert any("udp:127.0.0.1:9322" in line for line in listening)
+        from mavlink_bridge.monitor import default_sysid
+        for k in (n, n + 1):
+            assert any(f"udp:127.0.0.1:{9002 + 10 * k}" in line for line in listening), "".join(lines)
         monitors = [line for line in lines if "monitoring:" in line]
-        assert any("sysid 231 on udp:127.0.0.1:15631" in m for m in monitors), "".join(lines)
-        assert any("sysid 232 on udp:127.0.0.1:15632" in m for m in monitors), "".join(lines)
+        for k in (n, n + 1):
+            assert any(f"sysid {default_sysid(k)} on udp:127.0.0.1:{15600 + k}" in m for m in monitors), "".join(lines)
     finally:
         p.send_signal(signal.SIGTERM)            # the fleet passes it on to each vehicle once
         try:

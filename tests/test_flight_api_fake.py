@@ -11,16 +11,16 @@ from mavlink_bridge.autopilot_client import AutopilotClient
 from mavlink_bridge.fake_ardupilot import FakeArduPilot
 from mavlink_bridge.fake_copter_gcs import FakeCopterGcs
 from sitl.ardupilot_params import read_parm
-from sitl.flight_test import PROJECT, SimDaemon, fly_standard_flight
+from sitl.flight_test import PROJECT, SimDaemon, fly_standard_flight, free_instance
 
-INSTANCE = 23
-GCS_PORT = 14550 + 10 * INSTANCE
 
 
 @pytest.fixture
 def flying_quad(tmp_path):
     """Daemon (quad_x, ArduPilot link), fake ArduCopter serving GCS commands, and the client."""
     params = read_parm((PROJECT / "ardupilot_params" / "quad_x.parm").read_text())
+    INSTANCE = free_instance("ardupilot")
+    GCS_PORT = 14550 + 10 * INSTANCE
     with SimDaemon("quad_x", autopilot="ardupilot", instance=INSTANCE, log_dir=tmp_path) as sim:
         gcs = FakeCopterGcs(GCS_PORT, vehicle_type=2)
         copter = FakeArduPilot(params, ("127.0.0.1", 9002 + 10 * INSTANCE), frame_rate_hz=400)

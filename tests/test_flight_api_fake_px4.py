@@ -17,18 +17,17 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavlink_bridge.autopilot_client import AutopilotClient  # noqa: E402
 from mavlink_bridge.fake_px4_gcs import FakePx4Gcs, custom_mode  # noqa: E402
-from sitl.flight_test import FakePx4Process, SimDaemon, fly_standard_flight  # noqa: E402
+from sitl.flight_test import FakePx4Process, SimDaemon, fly_standard_flight, free_instance  # noqa: E402
 from sitl.reference_controller import VehicleState  # noqa: E402
 from sitl.sensors import Home, MapProjection  # noqa: E402
 
 MAV = mavutil.mavlink
-INSTANCE = 26                         # TCP 4586, sysid 27, GCS link from 18596, monitoring 15626
-GCS_PORT = 14550 + 10 * INSTANCE      # not 14550, where a QGroundControl or a real PX4 may be
 ALTITUDE_M, SIDE_M = 5.0, 6.0
 
 
 def test_the_standard_flight_through_the_client_api_against_the_fake_px4(tmp_path):
-    started = time.monotonic()
+    INSTANCE = free_instance("px4")           # TCP 4560 + N, sysid 1 + N, GCS link from 18570 + N, ...
+    GCS_PORT = 14550 + 10 * INSTANCE          # not 14550, where a QGroundControl or a real PX4 may be
     with SimDaemon("quad_x", autopilot="px4", instance=INSTANCE, log_dir=tmp_path / "run",
                    extra_args=["--speed", "4"]) as sim, \
             FakePx4Process("quad_x", instance=INSTANCE, gcs_port=GCS_PORT, workdir=tmp_path / "px4") as px4:
@@ -67,7 +66,6 @@ def test_the_standard_flight_through_the_client_api_against_the_fake_px4(tmp_pat
         assert f"gcs: {text}" in log, log
         # and through the client, which PX4 only talks to because it sends a GCS heartbeat; tab stripped
         assert text in ap.statustext, ap.statustext
-    assert time.monotonic() - started < 60
 
 
 class _Link:

@@ -247,7 +247,8 @@ def test_udp_mode_px4_listens_and_we_send_first():
 
 
 def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
-    instance = 40 + os.getpid() % 50
+    from sitl.flight_test import free_instance
+    instance = free_instance("px4")
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--fast",
                              "--instance", str(instance), "--monitor-port", "0", "--no-log"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

@@ -260,11 +260,13 @@ def test_battery_faults_change_capacity_sag_and_voltage():
 def test_sitl_run_refuses_bad_parameters_and_scenarios_before_flying(tmp_path, extra, message):
     import subprocess
     import sys
+
+    from sitl.flight_test import free_instance
     bad = tmp_path / "bad.txt"
     bad.write_text("1 SIM_MOT1_FAIL=1\n2 SIM_MOT5_FAIL=1\n")
     args = [str(bad) if a == "BAD" else a for a in extra]
     out = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
-                          "--instance", "77", "--log-dir", str(tmp_path / "runs"), *args],
+                          "--instance", str(free_instance("ardupilot")), "--log-dir", str(tmp_path / "runs"), *args],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert message.replace("BAD", str(bad)) in out.stderr

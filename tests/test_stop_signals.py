@@ -1,0 +1,124 @@
+"""`sitl run` as a real subprocess stops on SIGTERM / SIGINT in every state (issue 13 item 2): during
+start-up (imports, compile, bind), waiting for PX4 to connect, in the lockstep wait for a silent PX4,
+and in the pacing sleep of the slowest speed (--speed 0.01: 0.4 s of wall clock per 4 ms step).
+Each stop prints its latency (signal to exit); the bound asserted is loose (a loaded 2-core CI
+machine), the figures are in the output (`pytest -s`)."""
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from mavlink_bridge.fake_px4 import FakePx4, hover_mission
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.flight_test import free_instance
+
+ROOT = Path(__file__).resolve().parent.parent
+STOP_BOUND_S = 5.0           # the requirement is 1 s; a loaded CI machine adds interpreter teardown
+
+
+class Daemon:
+    def __init__(self, *extra: str, env=None):
+        self.instance = free_instance("px4")
+        self.port = 4560 + self.instance
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--instance", str(self.instance),
+             "--monitor-port", "0", "--no-log", *extra], cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        self.out = b""
+
+    def read_until(self, marker: bytes, timeout_s: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while marker not in self.out and time.monotonic() < deadline and self.proc.poll() is None:
+            if select.select([self.proc.stdout], [], [], 0.2)[0]:
+                self.out += os.read(self.proc.stdout.fileno(), 65536)
+        assert marker in self.out, (self.proc.poll(), self.out.decode(errors="replace"))
+
+    def stop(self, sig: int, state: str, codes=(0,)) -> float:
+        sent = time.monotonic()
+        self.proc.send_signal(sig)
+        try:
+            rest, _ = self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rest, _ = self.proc.communicate()
+            pytest.fail(f"{state}: still running 30 s after {signal.Signals(sig).name}")
+        latency = time.monotonic() - sent
+        self.out += rest
+        text = self.out.decode(errors="replace")
+        print(f"stop latency, {state}, {signal.Signals(sig).name}: {latency * 1e3:.0f} ms")
+        assert self.proc.returncode in codes, (self.proc.returncode, text)
+        assert "Traceback" not in text, text
+        assert latency < STOP_BOUND_S, (state, latency)
+        return latency
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_during_start_up_exits_cleanly(sig):
+    d = Daemon("--fast")
+    time.sleep(1.0)                       # importing numpy/numba, loading or compiling the kernel
+    assert d.proc.poll() is None
+    d.stop(sig, "start-up", codes=(0, 128 + sig))      # 128 + sig: still importing, before main()
+
+
+def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path):
+    """An empty numba cache: the kernel compiles for tens of seconds before any port opens."""
+    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path)})
+    time.sleep(8.0)
+    assert d.proc.poll() is None and b"listening on" not in d.out
+    d.stop(signal.SIGTERM, "cold numba compile")
+    assert b"stopped by SIGTERM during start-up" in d.out, d.out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_while_waiting_for_px4_to_connect(sig):
+    d = Daemon("--fast")
+    d.read_until(b"listening on")
+    d.stop(sig, "waiting for a connection")
+
+
+def test_a_stop_in_the_lockstep_wait_for_a_silent_px4():
+    d = Daemon("--fast")
+    d.read_until(b"listening on")
+    with socket.create_connection(("127.0.0.1", d.port)):     # connects, never answers a sensor frame
+        time.sleep(1.0)
+        d.stop(signal.SIGTERM, "lockstep wait")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_in_the_pacing_sleep_of_the_slowest_speed(sig):
+    d = Daemon("--speed", "0.01")
+    d.read_until(b"at 0.01x real time")
+    fake = FakePx4(load_airframe(resolve_airframe_path("quad_x")), hover_mission(1.0, 1.0), port=d.port)
+    flying = threading.Thread(target=lambda: _ignore_errors(fake.run, 60.0), daemon=True)
+    flying.start()
+    time.sleep(4.0)                       # PX4 in lockstep: each step now sleeps 0.4 s of wall clock
+    d.stop(sig, "pacing sleep at --speed 0.01")
+    flying.join(30.0)
+
+
+def _ignore_errors(fn, *args):
+    try:
+        fn(*args)
+    except Exception:                     # the fake PX4 loses its simulator: expected here
+        pass
+
+
+@pytest.mark.parametrize("value", ["1e-9", "1e-300", "0", "-1", "nan", "inf", "1e5"])
+def test_the_speed_factor_is_bounded_on_the_command_line_and_in_the_environment(value, capsys):
+    from sitl.cli import main
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--airframe", "quad_x", "--speed", value])
+    assert e.value.code == 2 and "expected a speed factor in [0.01, 1000]" in capsys.readouterr().err
+    from sitl.daemon import speed_from_env
+    with pytest.raises(ValueError, match=r"PX4_SIM_SPEED_FACTOR .*expected a speed factor in \[0.01, 1000\]"):
+        speed_from_env({"PX4_SIM_SPEED_FACTOR": value})
