@@ -153,7 +153,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     pace.add_argument("--fast", action="store_true", help="no pacing: as fast as the autopilot answers")
     p.add_argument("--udp", action="store_true",
                    help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
-    p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
+    p.add_argument("--fidelity", default=None, choices=("mechanical", "first_order", "averaged", "switching"),
+                   help="override the airframe's propulsion fidelity")
     p.add_argument("--px4-battery-port", type=options.port, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
     from sitl.monitoring import add_monitoring_arguments

@@ -28,7 +28,7 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("monitoring, sim parameters and logs")
     g.add_argument("--monitor-port", type=options.port_or_zero, default=None,
                    help="UDP port of the monitoring MAVLink system (default 15600 + instance; 0: any free port)")
-    g.add_argument("--monitor-host", default="127.0.0.1", help="address it binds (default 127.0.0.1)")
+    g.add_argument("--monitor-host", type=options.ipv4_host, default="127.0.0.1", help="address it binds (default 127.0.0.1)")
     g.add_argument("--sysid", type=options.ranged_int(1, 254, "a MAVLink system id"), default=None, help="its MAVLink system id (default 200 + instance)")
     g.add_argument("--monitor-out", action="append", default=[], metavar="HOST:PORT",
                    help="also stream to this address, e.g. 127.0.0.1:14550 for QGroundControl (repeatable)")
@@ -36,8 +36,8 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
                    help="rate of one streamed message in Hz of sim time, 0 = off (repeatable)")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a sim parameter at start, e.g. SIM_WIND_SPD=5 (repeatable; `sitl params` lists them)")
-    g.add_argument("--scenario", default=None, help="scenario file: timed parameter changes (docs/monitoring.md)")
-    g.add_argument("--log-dir", default=DEFAULT_LOG_BASE,
+    g.add_argument("--scenario", type=options.nonempty, default=None, help="scenario file: timed parameter changes (docs/monitoring.md)")
+    g.add_argument("--log-dir", type=options.nonempty, default=DEFAULT_LOG_BASE,
                    help=f"write the truth log of this run into a new directory under this one (default {DEFAULT_LOG_BASE})")
     g.add_argument("--no-log", action="store_true", help="write no truth log")
     g.add_argument("--log-rate", type=options.ranged_float(0.0, 100000.0, "a rate in Hz"), default=50.0, help="truth.csv rows per second of sim time (0: every step)")
@@ -45,8 +45,12 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
 
 def _address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
+    try:
+        host = options.ipv4_host(host)
+    except argparse.ArgumentTypeError:
+        host = ""
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"--monitor-out {text!r}: expected HOST:PORT, e.g. 127.0.0.1:14550")
+        raise ValueError(f"--monitor-out {text!r}: expected IPV4:PORT, e.g. 127.0.0.1:14550")
     return host, int(port)
 
 

@@ -31,6 +31,7 @@ def ranged_int(low: int, high: int | None = None, what: str = "an integer"):
                 f"{value}: expected {what} in {low}..{high}" if high is not None else f"{value}: expected {what} >= {low}")
         return value
     parse.__name__ = what          # argparse names the type in "invalid <name> value"
+    parse.numeric = True
     return parse
 
 
@@ -44,7 +45,26 @@ def ranged_float(low: float, high: float, what: str = "a number", low_open: bool
                 f"{text}: expected {what} in {'(' if low_open else '['}{low:g}, {high:g}]")
         return value
     parse.__name__ = what
+    parse.numeric = True
     return parse
+
+
+def nonempty(text: str) -> str:
+    """A path or name that is not empty (an empty path would mean the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a non-empty value")
+    return text
+
+
+def ipv4_host(text: str) -> str:
+    """An IPv4 address to bind or send to (or ``localhost``): no name lookup, no surprise address."""
+    import ipaddress
+    if text == "localhost":
+        return text
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an IPv4 address such as 127.0.0.1") from None
 
 
 port = ranged_int(PORT_MIN, PORT_MAX, "a UDP/TCP port")
