@@ -17,7 +17,7 @@ from . import options
 from .battery import S_ENERGY
 from .scenario import ScenarioPlayer, load_scenario
 from .sim_params import build_table, parse_assignment
-from .truth_log import TruthLog, make_log_dir
+from .truth_log import DEFAULT_MAX_MB, TruthLog, make_log_dir
 from .wind import Wind
 
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
@@ -41,6 +41,9 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"write the truth log of this run into a new directory under this one (default {DEFAULT_LOG_BASE})")
     g.add_argument("--no-log", action="store_true", help="write no truth log")
     g.add_argument("--log-rate", type=options.ranged_float(0.0, 100000.0, "a rate in Hz"), default=50.0, help="truth.csv rows per second of sim time (0: every step)")
+    g.add_argument("--log-max-mb", type=options.ranged_float(0.0, 1e7, "megabytes"), default=DEFAULT_MAX_MB,
+                   help=f"cap of the truth log's size; logging stops there, the vehicle flies on "
+                        f"(default {DEFAULT_MAX_MB:g} MB, about 8.7 h of sim time; 0: no cap)")
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -59,7 +62,8 @@ class Monitoring:
 
     def __init__(self, plant, *, instance: int = 0, home=None, link=None, port: int | None = None,
                  host: str = "127.0.0.1", sysid: int | None = None, params=(), scenario=None,
-                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, rates=None, targets=(), log=print):
+                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, log_max_mb: float = DEFAULT_MAX_MB,
+                 rates=None, targets=(), log=print):
         from mavlink_bridge import monitor
 
         self.plant = plant
@@ -76,7 +80,8 @@ class Monitoring:
         self.truth_log = None
         if log_dir:
             self.truth_log = TruthLog(make_log_dir(log_dir, plant.airframe.name, instance), plant,
-                                      rate_hz=log_rate_hz, info={"instance": instance, "sysid": sysid})
+                                      rate_hz=log_rate_hz, info={"instance": instance, "sysid": sysid},
+                                      max_bytes=log_max_mb * 1e6 if log_max_mb else None, warn=log)
         try:
             self.monitor = monitor.MonitorLink(
                 plant.airframe, home=home, params=self.table, port=port, host=host, sysid=sysid, rates=rates,
@@ -141,4 +146,5 @@ def attach_monitoring(plant, args: argparse.Namespace, *, home=None, link=None, 
     return Monitoring(plant, instance=getattr(args, "instance", 0), home=home, link=link, port=args.monitor_port,
                       host=args.monitor_host, sysid=args.sysid, params=args.param, scenario=args.scenario,
                       log_dir=None if args.no_log else args.log_dir, log_rate_hz=args.log_rate,
+                      log_max_mb=args.log_max_mb,
                       rates=parse_rates(args.monitor_rate), targets=[_address(a) for a in args.monitor_out], log=log)

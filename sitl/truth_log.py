@@ -11,7 +11,11 @@ A log directory (``<base>/<UTC date-time>-<airframe>-<instance>/``) holds
   current and, where the fidelity has them, phase currents (``switching``) or the line current of
   the DC-equivalent motor (``averaged``); per servo its angle.
 - ``run.json``: airframe, fidelity, start time, the monitoring endpoint and every parameter change
-  (time, name, value, source).
+  (time, name, value, source); ``logging_stopped`` (time, reason) if the log ended early.
+
+Size: at the default rates a run writes about 118 MB per hour of sim time. ``max_bytes`` (``sitl run
+--log-max-mb``, default DEFAULT_MAX_MB) caps the .tlog and the CSV together; at the cap, or when a
+write fails (a full disk: ENOSPC), logging stops with one warning and the vehicle keeps flying.
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ from .rotations import euler_from_quaternion
 from .types import Truth
 
 TLOG_NAME, CSV_NAME, RUN_NAME = "monitor.tlog", "truth.csv", "run.json"
+DEFAULT_MAX_MB = 1024.0                 # about 8.7 hours of sim time at the default rates
 
 
 def make_log_dir(base, airframe_name: str, instance: int = 0) -> Path:
@@ -64,9 +69,16 @@ def csv_columns(airframe, fidelity: str) -> list[str]:
 class TruthLog:
     """Writes one run's log directory (module docstring)."""
 
-    def __init__(self, directory, plant, *, rate_hz: float = 50.0, info: dict | None = None):
+    def __init__(self, directory, plant, *, rate_hz: float = 50.0, info: dict | None = None,
+                 max_bytes: float | None = DEFAULT_MAX_MB * 1e6, warn=print):
         if not (math.isfinite(rate_hz) and rate_hz >= 0):
             raise ValueError(f"log rate {rate_hz!r}: expected Hz >= 0 (0: every step)")
+        if max_bytes is not None and not max_bytes > 0:
+            raise ValueError(f"log size cap {max_bytes!r}: expected bytes > 0 (None: no cap)")
+        self.max_bytes = max_bytes
+        self.warn = warn
+        self.bytes_written = 0
+        self.stopped: str | None = None      # why logging stopped early (cap, write error)
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.plant = plant
@@ -79,7 +91,7 @@ class TruthLog:
         self._tlog = open(self.dir / TLOG_NAME, "wb")
         self._csv_file = open(self.dir / CSV_NAME, "w", newline="")
         self._csv = csv.writer(self._csv_file)
-        self._csv.writerow(csv_columns(plant.airframe, plant.fidelity))
+        self._write_row(csv_columns(plant.airframe, plant.fidelity), 0)
         self._next_us = 0
         self._last_us = -1
         self.closed = False
@@ -94,8 +106,36 @@ class TruthLog:
 
     def write_frame(self, frame: bytes, sim_us: int) -> None:
         """One MAVLink frame into the .tlog (the monitoring link calls this for every frame)."""
-        if not self.closed:
-            self._tlog.write(struct.pack(">Q", self.start_epoch_us + int(sim_us)) + bytes(frame))
+        if self.closed or self.stopped:
+            return
+        data = struct.pack(">Q", self.start_epoch_us + int(sim_us)) + bytes(frame)
+        if self._room_for(len(data), sim_us):
+            try:
+                self._tlog.write(data)
+            except OSError as e:
+                self._stop(f"cannot write {self.tlog_path}: {e.strerror or e}", sim_us)
+
+    def _room_for(self, n: int, sim_us: int) -> bool:
+        if self.max_bytes is not None and self.bytes_written + n > self.max_bytes:
+            self._stop(f"reached its size cap of {self.max_bytes / 1e6:g} MB (--log-max-mb)", sim_us)
+            return False
+        self.bytes_written += n
+        return True
+
+    def _write_row(self, row: list[str], sim_us: int) -> None:
+        if self._room_for(sum(map(len, row)) + len(row) + 1, sim_us):      # commas and CR LF
+            try:
+                self._csv.writerow(row)
+            except OSError as e:
+                self._stop(f"cannot write {self.csv_path}: {e.strerror or e}", sim_us)
+
+    def _stop(self, reason: str, sim_us: int) -> None:
+        """Stop logging (one warning): the vehicle keeps flying, what was written stays readable."""
+        if self.stopped:
+            return
+        self.stopped = reason
+        self.info["logging_stopped"] = {"time_s": sim_us * 1e-6, "reason": reason}
+        self.warn(f"truth log {self.dir}: {reason}; logging stopped at t {sim_us * 1e-6:.3f} s, the vehicle flies on")
 
     def event(self, time_us: int, name: str, value: float, source: str) -> None:
         self.info["events"].append({"time_s": time_us * 1e-6, "name": name, "value": value, "source": source})
@@ -106,7 +146,7 @@ class TruthLog:
         if t < self._last_us:
             self._next_us = 0
         self._last_us = t
-        if self.closed or t < self._next_us:
+        if self.closed or self.stopped or t < self._next_us:
             return
         self._next_us = t + self.interval_us if self.interval_us else t
         roll, pitch, yaw = euler_from_quaternion(truth.quaternion_wxyz)
@@ -127,15 +167,22 @@ class TruthLog:
                 values.append(drive[i, propulsion.IA])
         values += list(np.degrees(truth.servo_angle_rad))
         row += [f"{float(v):.7g}" for v in values]
-        self._csv.writerow(row)
+        self._write_row(row, t)
 
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
-        self._tlog.close()
-        self._csv_file.close()
-        (self.dir / RUN_NAME).write_text(json.dumps(self.info, indent=1))
+        for f, path in ((self._tlog, self.tlog_path), (self._csv_file, self.csv_path)):
+            try:
+                f.close()                      # flushes: a full disk shows here too
+            except OSError as e:
+                self._stop(f"cannot write {path}: {e.strerror or e}", self._last_us)
+        try:
+            (self.dir / RUN_NAME).write_text(json.dumps(self.info, indent=1))
+        except OSError as e:
+            if not self.stopped:               # after a write error this one is expected: said once
+                self.warn(f"truth log {self.dir}: cannot write {RUN_NAME}: {e.strerror or e}")
 
 
 def read_csv(path) -> dict[str, np.ndarray]:

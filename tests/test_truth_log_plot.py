@@ -167,3 +167,46 @@ def test_a_plant_reset_is_recorded(tmp_path):
     events = json.loads((m.log_dir / "run.json").read_text())["events"]
     assert events == [{"time_s": 0.004, "name": "PLANT_RESET", "value": 1.0,
                        "source": "the autopilot restarted; sim time starts again"}]
+
+
+# --- size cap and a full disk (issue 13 item 7) -----------------------------------------------------
+def test_the_log_stops_at_its_size_cap_with_one_warning_and_the_vehicle_flies_on(tmp_path):
+    a = load_airframe(resolve_airframe_path("quad_x"))
+    plant = Plant(a)
+    said: list[str] = []
+    m = Monitoring(plant, port=0, log_dir=tmp_path, log_rate_hz=0.0, log_max_mb=0.2, log=said.append)
+    idle = ActuatorCommands.idle(4, 0)
+    for _ in range(2000):                       # 8 s at every step: well over 200 kB
+        plant.step(idle, 4000)
+        m(plant.truth())
+    m.close()
+    warnings = [s for s in said if "logging stopped" in s]
+    assert len(warnings) == 1 and "size cap of 0.2 MB" in warnings[0], said
+    size = (m.log_dir / "truth.csv").stat().st_size + (m.log_dir / "monitor.tlog").stat().st_size
+    assert 0.15e6 < size <= 0.2e6
+    assert plant.truth().time_us == 2000 * 4000                   # flew on after the log stopped
+    stopped = json.loads((m.log_dir / "run.json").read_text())["logging_stopped"]
+    rows = read_csv(m.log_dir / "truth.csv")["time_s"]
+    assert stopped["time_s"] < 8.0 and rows[-1] <= stopped["time_s"] + 1e-9 and len(rows) > 100
+
+
+def test_a_full_disk_stops_the_log_with_one_warning_and_the_vehicle_flies_on(tmp_path):
+    """/dev/full answers every write with ENOSPC, as a full disk does."""
+    from sitl.truth_log import CSV_NAME, RUN_NAME, TLOG_NAME, TruthLog
+    a = load_airframe(resolve_airframe_path("quad_x"))
+    plant = Plant(a)
+    log_dir = tmp_path / "full"
+    log_dir.mkdir()
+    for name in (TLOG_NAME, CSV_NAME, RUN_NAME):
+        (log_dir / name).symlink_to("/dev/full")
+    said: list[str] = []
+    log = TruthLog(log_dir, plant, rate_hz=0.0, warn=said.append)
+    idle = ActuatorCommands.idle(4, 0)
+    for _ in range(500):
+        plant.step(idle, 4000)
+        t = plant.truth()
+        log.write_frame(b"\xfd" + bytes(40), t.time_us)
+        log.record(t)
+    log.close()
+    assert len(said) == 1 and "No space left on device" in said[0] and "the vehicle flies on" in said[0], said
+    assert log.stopped and plant.truth().time_us == 500 * 4000
