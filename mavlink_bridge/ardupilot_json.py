@@ -32,6 +32,7 @@ import numpy as np
 
 from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
+from sitl.sensors import SensorRanges
 from sitl.types import ActuatorCommands, Truth
 
 from .link import StepRequest
@@ -101,19 +102,20 @@ def _vector(name: str, values) -> list[float]:
     return out
 
 
-def encode_reply(truth: Truth, rpm: list[float] | None = None) -> bytes:
+def encode_reply(truth: Truth, rpm: list[float] | None = None, ranges: SensorRanges = SensorRanges()) -> bytes:
     """The JSON sensor line for ArduPilot, framed ``\\n{...}\\n``, keys in the order of protocols 2.3/6.5.
 
     accel_body is the specific force (level at rest about [0, 0, -9.81]); the quaternion is body->NED
     [w, x, y, z]; position is NED from home. ``velocity_wind`` and ``battery`` (left out when the plant's
 fidelity has no battery: voltage NaN) are read by 4.5/4.6-era
     SIM_JSON; ``rpm`` (rev/min, by SERVO channel) by the RPM patch (ArduPilot PR #32718); other
-    versions skip keys they do not know.
+    versions skip keys they do not know. The IMU saturates at ``ranges`` (sitl/sensors.py), as a real
+    one does: a tumbling vehicle sends no rate or force a flight IMU cannot report.
     """
+    accel, gyro = ranges.clip_imu(truth.specific_force_frd_m_s2, truth.angular_velocity_frd_rad_s)
     msg = {
         "timestamp": truth.time_us * 1e-6,
-        "imu": {"gyro": _vector("gyro", truth.angular_velocity_frd_rad_s),
-                "accel_body": _vector("accel_body", truth.specific_force_frd_m_s2)},
+        "imu": {"gyro": _vector("gyro", gyro), "accel_body": _vector("accel_body", accel)},
         "position": _vector("position", truth.position_ned_m),
         "quaternion": _vector("quaternion", truth.quaternion_wxyz),
         "velocity": _vector("velocity", truth.velocity_ned_m_s),
@@ -223,6 +225,7 @@ class ArduPilotJsonLink:
                  send_rpm: bool = True, idle_timeout_s: float | None = None, log=None):
         self.airframe = airframe
         self.decoder = OutputDecoder(ardupilot_outputs(airframe))
+        self.sensor_ranges = SensorRanges.from_airframe(airframe)
         self.send_rpm = send_rpm
         self.idle_timeout_s = idle_timeout_s
         self.stats = LinkStats()
@@ -252,7 +255,7 @@ class ArduPilotJsonLink:
         if not self._reply_pending:
             return
         rpm = self._rpm_by_channel(truth) if self.send_rpm else None
-        self._last_reply = encode_reply(truth, rpm)
+        self._last_reply = encode_reply(truth, rpm, self.sensor_ranges)
         self._reply_pending = False
         self._send(self._last_reply)
 

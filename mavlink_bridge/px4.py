@@ -38,7 +38,7 @@ import select
 import socket
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
@@ -49,7 +49,7 @@ from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.link import StepRequest  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.sensors import (HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, Home, MapProjection, SensorConfig,  # noqa: E402
-                          SensorSample, SensorSuite)
+                          SensorRanges, SensorSample, SensorSuite)
 from sitl.types import ActuatorCommands, Truth  # noqa: E402
 
 TCP_BASE_PORT = 4560
@@ -382,6 +382,8 @@ class Px4Link:
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.log = log
         self.udp = udp
+        if sensor_config.ranges is None:                  # the airframe's [sensors] full-scale ranges
+            sensor_config = replace(sensor_config, ranges=SensorRanges.from_airframe(airframe))
         self.sensors = SensorSuite(self.home, sensor_config, imu_interval_us=self.step_us)
         self._projection_origin = projection_origin(self.sensors.projection, self.home)
         self.actuators = ActuatorMap(airframe)

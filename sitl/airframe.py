@@ -190,6 +190,21 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "damping_n_s_m": Key("float", low=0.0, high=1e5),
         "friction_coefficient": Key("float", low=0.0, high=5.0),
     },
+    # full-scale ranges of the sensors (sitl/sensors.py SensorRanges); defaults: common flight parts
+    "sensors": {
+        "accel_full_scale_g": Key("float", required=False, low=2.0, high=64.0, default=16.0,
+                                  doc="accelerometer saturates at +- this (ICM-42688-P, BMI088: 16 g)"),
+        "gyro_full_scale_deg_s": Key("float", required=False, low=125.0, high=4000.0, default=2000.0,
+                                     doc="gyro saturates at +- this (ICM-42688-P, BMI088: 2000 deg/s)"),
+        "baro_min_pressure_pa": Key("float", required=False, low=0.0, high=120000.0, default=1000.0,
+                                    doc="lowest pressure the barometer reports (MS5611: 10 mbar)"),
+        "baro_max_pressure_pa": Key("float", required=False, low=50000.0, high=200000.0, default=120000.0,
+                                    doc="highest pressure the barometer reports (MS5611: 1200 mbar)"),
+        "gps_max_speed_m_s": Key("float", required=False, low=1.0, high=2000.0, default=500.0,
+                                 doc="fastest velocity the GPS reports (u-blox M8/M9: 500 m/s)"),
+        "gps_max_altitude_m": Key("float", required=False, low=100.0, high=100000.0, default=50000.0,
+                                  doc="highest altitude AMSL the GPS reports (u-blox M8/M9: 50 000 m)"),
+    },
     "px4": {
         "motor_channels": Key("ints", low=0, high=15,
                               doc="HIL_ACTUATOR_CONTROLS index that drives each rotor, in rotor order"),
@@ -218,7 +233,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
 }
 ARRAY_SECTIONS = {"rotor", "servo"}
-OPTIONAL_SECTIONS = {"servo", "px4", "ardupilot", "motor", "esc"}
+OPTIONAL_SECTIONS = {"servo", "px4", "ardupilot", "motor", "esc", "sensors"}
 
 
 def _check_value(key: Key, value: Any) -> str | None:
@@ -430,6 +445,10 @@ def _cross_checks(sec: dict, problems: list[str]) -> None:
             if twice:
                 problems.append(f"{ap}.motor_channels / servo_channels: expected every output channel once, "
                                 f"got {twice} more than once (one output cannot drive two actuators)")
+    sensors = sec.get("sensors", {})
+    if sensors and sensors["baro_min_pressure_pa"] >= sensors["baro_max_pressure_pa"]:
+        problems.append(f"sensors.baro_max_pressure_pa: expected more than baro_min_pressure_pa = "
+                        f"{sensors['baro_min_pressure_pa']}")
     if "landing_gear" in sec:
         _check_support(sec["landing_gear"].get("contact_points_m"), problems)
 

@@ -12,17 +12,21 @@ Models (defaults and rates from autopilot-protocols.md §4, what PX4 accepts fro
   sigma_b = sqrt(RW^2 tau / 2 (1 - phi^2)) (the exact discretisation Gazebo's imu plugin uses, Maybeck
   4-114). Current Gazebo (2025, #1065) sets the random walk to 0; we keep its densities and take the
   random walks of its previous ADIS16448 defaults so the bias does wander. The accelerometer reads
-  the specific force. Both saturate at PX4's id-0 FIFO ranges (+-16 g, +-2000 deg/s).
+  the specific force. Both saturate at their full-scale range (``SensorRanges``: +-16 g, +-2000 deg/s
+  by default, the ranges of ICM-42688-P / BMI088 flight IMUs and PX4's id-0 FIFO; an airframe's
+  ``[sensors]`` section overrides them). The truth stays unclipped.
 - Magnetometer: the field of the World Magnetic Model (``pygeomag``) at the home location and date,
   rotated into the body, with Gazebo's noise density, bias random walk and correlation time. EKF2
   checks strength and inclination against its own WMM tables at the GPS position
   (px4-sitl-notes.md §3), which is why this must not be a hand-typed vector.
 - Barometer: the ISA pressure at the truth altitude (sitl.atmosphere) with 1 Pa RMS noise (Gazebo),
-  the ISA temperature, and the pressure altitude computed from the noisy pressure.
+  clipped to the range the part reports (MS5611: 10-1200 mbar), the ISA temperature, and the
+  pressure altitude computed from that pressure.
 - GPS: the truth delayed by ``delay_us`` (Gazebo: 120 ms), with a first-order Gauss-Markov position
   error (tau 60 s as Gazebo's correlation time) and white velocity noise; lat/lon by PX4's
   MapProjection (azimuthal equidistant, R = 6 371 000 m, autopilot-protocols.md §6.7) so that PX4's
-  ground-truth local position equals our truth position.
+  ground-truth local position equals our truth position. The velocity is limited to the receiver's
+  largest speed and the altitude to its largest altitude (u-blox M8/M9: 500 m/s, 50 km).
 
 Every noise must stay above one PX4 quantisation step, or PX4's validator marks the sensor STALE
 after 100 equal samples (px4-sitl-notes.md §3, "Add noise"); ``SensorSuite`` refuses such a config.
@@ -43,8 +47,6 @@ from sitl.types import Truth
 
 EARTH_RADIUS_M = 6371000.0            # PX4 lib/geo CONSTANTS_RADIUS_OF_EARTH
 GAUSS_PER_NANOTESLA = 1e-5
-ACCEL_RANGE_M_S2 = 16.0 * STANDARD_GRAVITY_M_S2                 # PX4 id-0 FIFO, update_sensors()
-GYRO_RANGE_RAD_S = math.radians(2000.0)
 ACCEL_STEP_M_S2 = STANDARD_GRAVITY_M_S2 / 2048.0                 # PX4 FIFO quantisation
 GYRO_STEP_RAD_S = math.radians(2000.0) / 32768.0
 MAG_STEP_GAUSS = 1e-6                                           # PX4 validator's "equal" threshold
@@ -144,6 +146,33 @@ def wmm_field_ned_gauss(home: Home, year: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class SensorRanges:
+    """What the parts can report (module docstring); ``from_airframe`` reads ``[sensors]``."""
+
+    accel_m_s2: float = 16.0 * STANDARD_GRAVITY_M_S2
+    gyro_rad_s: float = math.radians(2000.0)
+    baro_min_pa: float = 1000.0
+    baro_max_pa: float = 120000.0
+    gps_max_speed_m_s: float = 500.0
+    gps_max_altitude_m: float = 50000.0
+
+    @classmethod
+    def from_airframe(cls, airframe) -> "SensorRanges":
+        from sitl.airframe import SCHEMA
+        sec = airframe.sections.get("sensors") or {}
+        value = {k: sec.get(k, key.default) for k, key in SCHEMA["sensors"].items()}
+        return cls(accel_m_s2=value["accel_full_scale_g"] * STANDARD_GRAVITY_M_S2,
+                   gyro_rad_s=math.radians(value["gyro_full_scale_deg_s"]),
+                   baro_min_pa=value["baro_min_pressure_pa"], baro_max_pa=value["baro_max_pressure_pa"],
+                   gps_max_speed_m_s=value["gps_max_speed_m_s"], gps_max_altitude_m=value["gps_max_altitude_m"])
+
+    def clip_imu(self, specific_force_frd_m_s2, rates_frd_rad_s) -> tuple[np.ndarray, np.ndarray]:
+        """An ideal IMU of these ranges: each axis saturated (for links that send the truth's IMU)."""
+        return (np.clip(specific_force_frd_m_s2, -self.accel_m_s2, self.accel_m_s2),
+                np.clip(rates_frd_rad_s, -self.gyro_rad_s, self.gyro_rad_s))
+
+
+@dataclass(frozen=True)
 class NoiseModel:
     """White noise density and Gauss-Markov bias of a 3-axis sensor (units per sqrt(Hz))."""
 
@@ -234,6 +263,7 @@ class SensorConfig:
     gps_satellites: int = 12               # >= EKF2_REQ_NSATS = 6
     seed: int = 0
     magnetic_year: float | None = None     # decimal year for the WMM; None = today's date
+    ranges: SensorRanges | None = None     # None: the defaults (links pass the airframe's)
 
     def check(self, imu_interval_us: int) -> None:
         """Refuse noise below a quantisation step: PX4 would mark the sensor STALE (px4-sitl-notes §3)."""
@@ -355,6 +385,7 @@ class SensorSuite:
         self.config = config
         self.imu_interval_us = imu_interval_us
         self.projection = MapProjection(home.lat_deg, home.lon_deg)
+        self.ranges = config.ranges or SensorRanges()
         year = config.magnetic_year
         if year is None:
             year = decimal_year(_dt.datetime.now(_dt.timezone.utc))
@@ -389,9 +420,10 @@ class SensorSuite:
         self._last_time_us = t
         f = self.faults
         values = np.zeros(12)
-        self._accel.read(dt_s, truth.specific_force_frd_m_s2, f.accel.noise_scale, f.accel.bias, ACCEL_RANGE_M_S2,
+        r = self.ranges
+        self._accel.read(dt_s, truth.specific_force_frd_m_s2, f.accel.noise_scale, f.accel.bias, r.accel_m_s2,
                          values, 0)
-        self._gyro.read(dt_s, truth.angular_velocity_frd_rad_s, f.gyro.noise_scale, f.gyro.bias, GYRO_RANGE_RAD_S,
+        self._gyro.read(dt_s, truth.angular_velocity_frd_rad_s, f.gyro.noise_scale, f.gyro.bias, r.gyro_rad_s,
                         values, 3)
         has = HAS_ACCEL | HAS_GYRO
         if t >= self._mag_next_us:
@@ -405,6 +437,7 @@ class SensorSuite:
             temperature_k, pressure_pa, _ = isa(truth.altitude_amsl_m)
             p = pressure_pa + f.baro.noise_scale * self.config.baro_noise_pa * self._baro_rng.standard_normal() \
                 + f.baro.bias
+            p = min(r.baro_max_pa, max(r.baro_min_pa, p))
             values[9:12] = p, temperature_k - 273.15, pressure_altitude_m(p)
             has |= HAS_BARO
         self._delay_line.append(truth)
@@ -463,6 +496,10 @@ class SensorSuite:
         pos = old.position_ned_m + self._gps_error + self.faults.gps.bias
         lat, lon = self.projection.reproject(float(pos[0]), float(pos[1]))
         vel = old.velocity_ned_m_s + self.faults.gps.noise_scale * c.gps_velocity_sigma_m_s * self._gps_rng.standard_normal(3)
-        return GpsFix(time_us=old.time_us, lat_deg=lat, lon_deg=lon, alt_m=self.home.alt_m - float(pos[2]),
+        speed = float(np.linalg.norm(vel))
+        if speed > self.ranges.gps_max_speed_m_s:
+            vel = vel * (self.ranges.gps_max_speed_m_s / speed)
+        alt = min(self.home.alt_m - float(pos[2]), self.ranges.gps_max_altitude_m)
+        return GpsFix(time_us=old.time_us, lat_deg=lat, lon_deg=lon, alt_m=alt,
                       velocity_ned_m_s=vel, eph_m=c.gps_horizontal_sigma_m, epv_m=c.gps_vertical_sigma_m,
                       satellites=c.gps_satellites)
