@@ -215,6 +215,8 @@ def cmd_demo(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        if summary["failure"]:
+            print(f"demo {summary['airframe']}: FAILED: {summary['failure']}")
         print(f"demo {summary['airframe']}: {'completed' if summary['completed'] else 'NOT completed'}, "
               f"{summary['waypoints_reached']}/{summary['waypoints']} waypoints, max altitude "
               f"{summary['max_altitude_m']:.2f} m, largest error while holding {summary['max_hold_error_m']:.2f} m, "

@@ -252,11 +252,13 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
 
 
 def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print,
-             monitoring_args=None) -> dict:
+             monitoring_args=None, fake_kw=None) -> dict:
     """``sitl demo``: the daemon and the fake PX4 (reference controller) over a real TCP socket on
     127.0.0.1; take off, hover, yaw, fly a square, land. Returns the summary (truth-based errors).
     ``monitoring_args`` (the parsed monitoring options, sitl/monitoring.py): also run the monitoring
-    link, sim parameters, scenario and truth log."""
+    link, sim parameters, scenario and truth log; its port is checked before the compile (the default
+    15600, if taken, gives way to a free one). A flight that fails (a waypoint not reached, the fake
+    PX4 timing out) returns a summary with ``completed`` False and ``failure`` saying why."""
     import numpy as np
 
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
@@ -266,6 +268,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
 
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     home = Home.from_env()
+    if monitoring_args is not None:
+        monitoring_args = _demo_monitoring_port(monitoring_args, log)
     plant = Plant(airframe, home_altitude_m=home.alt_m)
     plant.warm_up()
     link = Px4Link(airframe, port=port, home=home, log=log)
@@ -301,9 +305,12 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
 
     thread = threading.Thread(target=serve, name="sitl-daemon", daemon=True)
     thread.start()
-    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log)
+    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log, **(fake_kw or {}))
+    failure = None
     try:
         flight = fake.run(timeout_s=600.0)
+    except (TimeoutError, ConnectionError) as e:      # a failed flight: the summary says so
+        flight, failure = fake.flight, str(e)
     finally:
         link.close()
         thread.join(10.0)
@@ -311,6 +318,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
             monitoring.close()
     if "error" in result:
         raise result["error"]
+    if not track:
+        raise RuntimeError(f"demo: the daemon never stepped ({failure or 'no PX4 connected'})")
     times = np.array([t for t, *_ in track])
     pos = np.array([p for _, p, *_ in track])
     origin = pos[0]
@@ -329,8 +338,29 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         "battery_consumed_mah": float(track[-1][4]), "battery_voltage_v": float(track[-1][3]),
         "steps": stats.steps if stats else 0, "wall_s": stats.wall_s if stats else 0.0,
         "lockstep_timeouts": link.stats.lockstep_timeouts, "sensor_groups": dict(flight.groups_accepted),
-        "stale_sensors": sorted(flight.stale),
+        "stale_sensors": sorted(flight.stale), "failure": failure,
     }
+
+
+def _demo_monitoring_port(args: argparse.Namespace, log) -> argparse.Namespace:
+    """The demo's monitoring options with a port that is free now (checked before the compile): the
+    one asked for (OSError if taken), else the default 15600 or, if taken, any free one."""
+    import socket
+
+    from mavlink_bridge.monitor import default_port
+    wanted = args.monitor_port if args.monitor_port is not None else default_port(0)
+    if wanted == 0:
+        return args
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((args.monitor_host, wanted))
+            return args
+        except OSError as e:
+            if args.monitor_port is not None:
+                raise OSError(e.errno, f"monitoring port udp:{args.monitor_host}:{wanted} is taken ({e.strerror}); "
+                                       "give another --monitor-port, or 0 for any free one") from None
+    log(f"monitoring port {wanted} is taken (another daemon?); using a free one")
+    return argparse.Namespace(**{**vars(args), "monitor_port": 0})
 
 
 def exit_now(code: int) -> None:
