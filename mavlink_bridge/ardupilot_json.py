@@ -1,6 +1,6 @@
 """ArduPilot SITL JSON link (``--model JSON``): binary servo packets in, one JSON line out per packet.
 
-Contract: /work/shared/reference/autopilot-protocols.md section 2 (AP source ``libraries/SITL/SIM_JSON.*``)
+Contract: ../shared/reference/autopilot-protocols.md (beside the checkout) section 2 (AP source ``libraries/SITL/SIM_JSON.*``)
 and ardupilot-sitl-notes.md sections 3-4 (what ArduCopter does at run time).
 
 - ArduPilot sends each servo packet from an unbound ephemeral port to us (UDP 9002 + 10 * instance);

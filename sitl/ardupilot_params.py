@@ -4,7 +4,7 @@ Everything ArduCopter must be told about a vehicle comes from the airframe's ``[
 section, so the shipped ``ardupilot_params/*.parm`` files are generated, not written by hand, and cannot
 drift from the airframe files (``sitl ardupilot-params --check`` compares them).
 
-References (all in /work/shared/reference):
+References (all in ../shared/reference/, beside the checkout):
 - motor numbering: ``AP_MotorsMatrix::setup_quad_matrix`` / ``setup_hexa_matrix`` and
   ``AP_MotorsTri`` (ArduPilot master 2025-07); motor n is driven by ``SERVOn_FUNCTION = 32 + n``
   (k_motor1 = 33, autopilot-protocols.md section 3.1);

@@ -1,6 +1,6 @@
 """ArduPilot SITL JSON link: packet layouts, reply framing, lockstep (resend/restart), bad packets.
 
-Layouts and parser rules: /work/shared/reference/autopilot-protocols.md section 2 and
+Layouts and parser rules: ../shared/reference/autopilot-protocols.md (beside the checkout) section 2 and
 ardupilot-sitl-notes.md section 3. Real UDP on 127.0.0.1 throughout.
 """
 from __future__ import annotations
