@@ -1,7 +1,7 @@
 """ArduPilot SITL JSON link (``--model JSON``): binary servo packets in, one JSON line out per packet.
 
-Contract: ../shared/reference/autopilot-protocols.md (beside the checkout) section 2 (AP source ``libraries/SITL/SIM_JSON.*``)
-and ardupilot-sitl-notes.md sections 3-4 (what ArduCopter does at run time).
+Contract: ../shared/reference/autopilot-protocols.md (beside the checkout) section 2 (AP source
+``libraries/SITL/SIM_JSON.*``) and ardupilot-sitl-notes.md sections 3-4 (what ArduCopter does at run time).
 
 - ArduPilot sends each servo packet from an unbound ephemeral port to us (UDP 9002 + 10 * instance);
   we answer the packet's source address (notes section 3).

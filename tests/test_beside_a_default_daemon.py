@@ -1,0 +1,52 @@
+"""The port-sensitive paths beside a real `sitl run` on the default ports (issue 13 item 10): PX4 TCP
+4560 and monitoring UDP 15600 held by a daemon (started here if they are free, else someone else
+holds them already), a second daemon on the defaults refuses with a message, `sitl demo` flies on
+a free port, and free_instance never hands out the defaults."""
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sitl.flight_test import _free_now, free_instance, instance_ports
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def _start_default_daemon():
+    if not all(_free_now(p) for p in (4560, 15600)):
+        return None                                           # held already: the situation under test
+    proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--no-log"], cwd=ROOT,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    out, deadline = b"", time.monotonic() + 300
+    while b"monitoring:" not in out and time.monotonic() < deadline and proc.poll() is None:
+        if select.select([proc.stdout], [], [], 0.5)[0]:
+            out += os.read(proc.stdout.fileno(), 65536)
+    assert b"listening on tcp://127.0.0.1:4560" in out and b"udp:127.0.0.1:15600" in out, out
+    return proc
+
+
+def test_the_port_sensitive_paths_beside_a_daemon_on_the_default_ports():
+    daemon = _start_default_daemon()
+    try:
+        assert not _free_now(4560) and not _free_now(15600)
+        n = free_instance("px4")
+        assert n != 0 and all(_free_now(p) for p in instance_ports("px4", n))
+        second = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--no-log"], cwd=ROOT,
+                                env=ENV, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2 and "Traceback" not in second.stderr, second.stderr
+        assert "another simulator" in second.stderr or "another daemon" in second.stderr, second.stderr
+        demo = subprocess.run([sys.executable, "-m", "sitl.cli", "demo", "--airframe", "quad_x", "--fast", "--no-log"],
+                              cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=600)
+        assert demo.returncode == 0 and "monitoring port 15600 is taken" in demo.stdout, demo.stdout + demo.stderr
+    finally:
+        if daemon is not None:
+            daemon.send_signal(signal.SIGTERM)
+            daemon.communicate(timeout=30)
+    if daemon is not None:
+        assert daemon.returncode == 0
