@@ -211,7 +211,11 @@ def add_run(sub) -> None:
 
 def cmd_demo(args) -> int:
     from .daemon import run_demo
-    summary = run_demo(args.airframe, speed=None if args.fast else args.speed, monitoring_args=args)
+    try:
+        summary = run_demo(args.airframe, speed=None if args.fast else args.speed, monitoring_args=args)
+    except KeyboardInterrupt:                # Ctrl-C: the link and logs are closed on the way out
+        print("sitl demo: interrupted", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(summary))
     else:
