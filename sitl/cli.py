@@ -31,14 +31,20 @@ def _airframe_arg(p: argparse.ArgumentParser, flag: bool = True) -> None:
 
 # --- sitl airframe check ------------------------------------------------------------------------
 def cmd_airframe_check(args) -> int:
+    from .plant import Plant
     from .trim import find_hover, full_throttle_thrust
     status = 0
     for name in args.files:
         path = resolve_airframe_path(name)
         try:
             a = load_airframe(path)
+            Plant(a)                     # what `sitl run` builds: the gear's equilibrium, the drive chain
         except AirframeError as e:
             print(e, file=sys.stderr)
+            status = 1
+            continue
+        except ValueError as e:
+            print(f"{path}: {e}", file=sys.stderr)
             status = 1
             continue
         weight = a.mass_kg * STANDARD_GRAVITY_M_S2
