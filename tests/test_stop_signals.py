@@ -26,11 +26,11 @@ STOP_BOUND_S = 5.0           # the requirement is 1 s; a loaded CI machine adds 
 
 
 class Daemon:
-    def __init__(self, *extra: str, env=None):
+    def __init__(self, *extra: str, env=None, airframe="quad_x"):
         self.instance = free_instance("px4")
         self.port = 4560 + self.instance
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--instance", str(self.instance),
+            [sys.executable, "-m", "sitl.cli", "run", "--airframe", airframe, "--instance", str(self.instance),
              "--monitor-port", "0", "--no-log", *extra], cwd=ROOT,
             env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -71,11 +71,13 @@ def test_a_stop_during_start_up_exits_cleanly(sig):
 
 
 def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path):
-    """An empty numba cache: the kernel compiles for tens of seconds before any port opens."""
-    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path)})
-    time.sleep(8.0)
-    assert d.proc.poll() is None and b"listening on" not in d.out
+    """An empty numba cache: the tricopter's switching kernel compiles for tens of seconds before any
+    port opens."""
+    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path)}, airframe="tricopter")
+    time.sleep(4.0)
+    assert d.proc.poll() is None
     d.stop(signal.SIGTERM, "cold numba compile")
+    assert b"listening on" not in d.out, d.out
     assert b"stopped by SIGTERM during start-up" in d.out, d.out
 
 
