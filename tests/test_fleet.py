@@ -17,8 +17,7 @@ def test_child_arguments_replace_count_and_instance():
 
 def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
     from sitl.flight_test import free_instance
-    n = free_instance("ardupilot", count=2, first=1)
-    n = n if n % 55 < 54 else free_instance("ardupilot", count=2, first=55)   # sysids 200 + N, wrapping
+    n = free_instance("ardupilot", count=2)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
                           "--instance", str(n), "--count", "2", "--no-log"], cwd=tmp_path, env=env,
