@@ -38,7 +38,7 @@ import select
 import socket
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
@@ -49,11 +49,12 @@ from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.link import StepRequest  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.sensors import (HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, Home, MapProjection, SensorConfig,  # noqa: E402
-                          SensorSample, SensorSuite)
+                          SensorRanges, SensorSample, SensorSuite)
 from sitl.types import ActuatorCommands, Truth  # noqa: E402
 
 TCP_BASE_PORT = 4560
 UDP_BASE_PORT = 14560
+MAX_INSTANCE = 100
 DEFAULT_STEP_US = 4000                       # 250 Hz, IMU_INTEG_RATE 250 (§1.4)
 SIM_SYSID, SIM_COMPID = 1, 200               # what Gazebo packs with; PX4 does not check (§1.2)
 
@@ -369,8 +370,8 @@ class Px4Link:
                  port: int | None = None, home: Home | None = None, sensor_config: SensorConfig = SensorConfig(),
                  step_us: int = DEFAULT_STEP_US, lockstep_timeout_s: float = 0.05,
                  utc_start_us: int | None = None, battery_port: int | None = None, log=print):
-        if not 0 <= instance <= 100:
-            raise ValueError(f"instance {instance}: expected 0..100")
+        if not 0 <= instance <= MAX_INSTANCE:
+            raise ValueError(f"instance {instance}: expected 0..{MAX_INSTANCE}")
         if step_us <= 0:
             raise ValueError(f"step_us {step_us}: expected a positive number of microseconds")
         if "px4" not in airframe.sections:
@@ -381,6 +382,8 @@ class Px4Link:
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.log = log
         self.udp = udp
+        if sensor_config.ranges is None:                  # the airframe's [sensors] full-scale ranges
+            sensor_config = replace(sensor_config, ranges=SensorRanges.from_airframe(airframe))
         self.sensors = SensorSuite(self.home, sensor_config, imu_interval_us=self.step_us)
         self._projection_origin = projection_origin(self.sensors.projection, self.home)
         self.actuators = ActuatorMap(airframe)

@@ -4,12 +4,19 @@ Machine-readable output (``--json``) is part of the interface: scripts and CI re
 """
 from __future__ import annotations
 
+if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+    import signal as _signal
+    import sys as _sys
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+
 import argparse
 import json
 import sys
 
 import numpy as np
 
+from . import options
 from .airframe import AirframeError, load_airframe, resolve_airframe_path
 from .atmosphere import STANDARD_GRAVITY_M_S2
 
@@ -24,14 +31,20 @@ def _airframe_arg(p: argparse.ArgumentParser, flag: bool = True) -> None:
 
 # --- sitl airframe check ------------------------------------------------------------------------
 def cmd_airframe_check(args) -> int:
+    from .plant import Plant
     from .trim import find_hover, full_throttle_thrust
     status = 0
     for name in args.files:
         path = resolve_airframe_path(name)
         try:
             a = load_airframe(path)
+            Plant(a)                     # what `sitl run` builds: the gear's equilibrium, the drive chain
         except AirframeError as e:
             print(e, file=sys.stderr)
+            status = 1
+            continue
+        except ValueError as e:
+            print(f"{path}: {e}", file=sys.stderr)
             status = 1
             continue
         weight = a.mass_kg * STANDARD_GRAVITY_M_S2
@@ -93,7 +106,8 @@ def cmd_trim(args) -> int:
 def add_trim(sub) -> None:
     p = sub.add_parser("trim", help="hover equilibrium and its eigenvalues")
     _airframe_arg(p)
-    p.add_argument("--fidelity", default=None, help="propulsion level for the throttles (default: the airframe's)")
+    p.add_argument("--fidelity", default=None, choices=("first_order", "averaged", "switching"),
+                   help="propulsion level for the throttles (default: the airframe's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_trim)
 
@@ -126,9 +140,10 @@ def cmd_bench(args) -> int:
 def add_bench(sub) -> None:
     p = sub.add_parser("bench", help="steps/s and real-time factor of each airframe and fidelity")
     p.add_argument("--airframe", action="append", help="only these (repeatable); default: every shipped airframe")
-    p.add_argument("--seconds", type=float, default=1.0, help="time spent per measurement")
+    p.add_argument("--seconds", type=options.ranged_float(0.001, 3600.0, "seconds"), default=1.0,
+                   help="time spent per measurement")
     p.add_argument("--no-lockstep", action="store_true", help="leave out the PX4 lockstep round trip")
-    p.add_argument("--lockstep-steps", type=int, default=3000, metavar="N",
+    p.add_argument("--lockstep-steps", type=options.ranged_int(1, 10 ** 7, "a step count"), default=3000, metavar="N",
                    help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
@@ -179,8 +194,14 @@ def add_ardupilot_params(sub) -> None:
 # --- sitl run / demo / px4-airframe (PX4 link, sitl/daemon.py) ---------------------------------
 def cmd_run(args) -> int:
     from .daemon import run_command
+    from .options import check_instance_ports
     if args.count > 1:
         from .fleet import run_fleet
+        try:
+            check_instance_ports(args.autopilot, args.instance, args.count, args.udp)
+        except ValueError as e:
+            print(f"sitl run: {e}", file=sys.stderr)
+            return 2
         return run_fleet(sys.argv[sys.argv.index("run") + 1:], args.instance, args.count)
     return run_command(args)
 
@@ -189,17 +210,23 @@ def add_run(sub) -> None:
     from .daemon import add_run_arguments
     p = sub.add_parser("run", help="the simulator daemon: serve PX4 (TCP 4560+N) or ArduPilot (JSON)")
     add_run_arguments(p)
-    p.add_argument("--count", type=int, default=1,
-                   help="start this many vehicles, instances N, N+1, ... (one process each; sitl/fleet.py)")
+    p.add_argument("--count", type=options.count, default=1,
+                   help=f"1..{options.COUNT_MAX}: start this many vehicles, instances N, N+1, ... (one process each; sitl/fleet.py)")
     p.set_defaults(func=cmd_run)
 
 
 def cmd_demo(args) -> int:
     from .daemon import run_demo
-    summary = run_demo(args.airframe, speed=None if args.fast else args.speed, monitoring_args=args)
+    try:
+        summary = run_demo(args.airframe, speed=None if args.fast else args.speed, monitoring_args=args)
+    except KeyboardInterrupt:                # Ctrl-C: the link and logs are closed on the way out
+        print("sitl demo: interrupted", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(summary))
     else:
+        if summary["failure"]:
+            print(f"demo {summary['airframe']}: FAILED: {summary['failure']}")
         print(f"demo {summary['airframe']}: {'completed' if summary['completed'] else 'NOT completed'}, "
               f"{summary['waypoints_reached']}/{summary['waypoints']} waypoints, max altitude "
               f"{summary['max_altitude_m']:.2f} m, largest error while holding {summary['max_hold_error_m']:.2f} m, "
@@ -213,7 +240,8 @@ def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="fly take-off, hover, yaw, square, land against a built-in PX4 stand-in")
     _airframe_arg(p)
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=1.0, help="speed factor against the wall clock (default 1)")
+    pace.add_argument("--speed", type=options.speed, default=1.0,
+                      help=f"speed factor against the wall clock, {options.SPEED_MIN:g}..{options.SPEED_MAX:g} (default 1)")
     pace.add_argument("--fast", action="store_true", help="as fast as the controller answers")
     p.add_argument("--json", action="store_true")
     from .monitoring import add_monitoring_arguments
@@ -274,9 +302,10 @@ def cmd_thrust_stand(args) -> int:
 def add_thrust_stand(sub) -> None:
     p = sub.add_parser("thrust-stand", help="one rotor to steady state at each throttle: rpm, thrust, current, power")
     _airframe_arg(p)
-    p.add_argument("--rotor", type=int, default=0, help="rotor index in the airframe file (default 0)")
+    p.add_argument("--rotor", type=options.ranged_int(0, None, "a rotor index"), default=0,
+                   help="rotor index in the airframe file (default 0)")
     supply = p.add_mutually_exclusive_group()
-    supply.add_argument("--voltage", type=float, help="stiff bench supply of this voltage (default: the battery)")
+    supply.add_argument("--voltage", type=options.ranged_float(0.0, 1000.0, "volts", low_open=True), help="stiff bench supply of this voltage (default: the battery)")
     supply.add_argument("--battery", action="store_true", help="the airframe's battery at its initial state")
     p.add_argument("--throttle", default="0.1:1.0:0.1", help="START:STOP:STEP or one value (default 0.1:1.0:0.1)")
     p.add_argument("--fidelity", choices=("first_order", "averaged", "switching"), help="default: the airframe's")
@@ -350,12 +379,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The program (argv None: sys.argv) or an in-process call (tests)."""
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
     except AirframeError as e:
         print(e, file=sys.stderr)
-        return 1
+        code = 1
+    except (ValueError, OSError) as e:      # bad input found past the parser: a message, never a traceback
+        print(f"sitl {args.command}: {e}", file=sys.stderr)
+        code = 2
+    if argv is None and args.func is cmd_run:
+        from .daemon import exit_now
+        exit_now(code)
+    return code
 
 
 if __name__ == "__main__":

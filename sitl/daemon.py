@@ -14,6 +14,12 @@ own ``--speedup``, §2.4) is never slowed down.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+    import signal as _signal
+    import sys as _sys
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+
 import argparse
 import os
 import signal
@@ -22,6 +28,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from sitl import options
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
 
 
@@ -35,23 +42,21 @@ def speed_from_env(env=None) -> float:
         value = float(raw)
     except ValueError:
         raise ValueError(f"PX4_SIM_SPEED_FACTOR={raw!r}: expected a positive number") from None
-    check_speed(value, "PX4_SIM_SPEED_FACTOR")
+    options.check_speed(value, "PX4_SIM_SPEED_FACTOR")
     return value
 
 
-def check_speed(value: float, name: str = "--speed") -> None:
-    if not (value > 0 and value < 1e4):
-        raise ValueError(f"{name} {value!r}: expected a positive speed factor below 10000")
-
-
 class Pacer:
-    """Keeps sim time at ``speed`` times the wall clock (``speed=None``: no pacing)."""
+    """Keeps sim time at ``speed`` times the wall clock (``speed=None``: no pacing). A sleep is cut
+    into slices of at most SLICE_S and ends early once ``stop`` (a threading.Event) is set."""
 
     MAX_LAG_S = 0.5      # further behind than this: re-anchor instead of running flat out to catch up
+    SLICE_S = 0.1
 
-    def __init__(self, speed: float | None, clock=time.monotonic, sleep=time.sleep):
+    def __init__(self, speed: float | None, clock=time.monotonic, stop: threading.Event | None = None):
         self.speed = speed
-        self.clock, self.sleep = clock, sleep
+        self.clock = clock
+        self.stop = threading.Event() if stop is None else stop
         self._anchor: tuple[float, int, float | None] | None = None
         self.overruns = 0
 
@@ -65,12 +70,14 @@ class Pacer:
             self._anchor = (now, sim_us, speed)
             return
         wall0, sim0, _ = self._anchor
-        delay = wall0 + (sim_us - sim0) * 1e-6 / speed - now
-        if delay > 0:
-            self.sleep(delay)
-        elif delay < -self.MAX_LAG_S:
+        due = wall0 + (sim_us - sim0) * 1e-6 / speed
+        delay = due - now
+        if delay < -self.MAX_LAG_S:
             self.overruns += 1
             self._anchor = (now, sim_us, speed)
+        while delay > 0 and not self.stop.is_set():
+            self.stop.wait(min(delay, self.SLICE_S))
+            delay = due - self.clock()
 
 
 @dataclass
@@ -137,62 +144,97 @@ def make_link(autopilot: str, airframe, *, instance: int = 0, udp: bool = False,
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--airframe", required=True, help="airframe file or shipped name (tricopter, quad_x, ...)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--instance", type=int, default=0, help="vehicle instance N: TCP 4560+N (PX4), UDP 9002+10N (AP)")
+    p.add_argument("--instance", type=options.instance, default=0,
+                   help="vehicle instance N: TCP 4560+N (PX4), UDP 9002+10N (AP)")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=None,
-                      help="speed factor against the wall clock (default PX4_SIM_SPEED_FACTOR or 1)")
+    pace.add_argument("--speed", type=options.speed, default=None,
+                      help=f"speed factor against the wall clock, {options.SPEED_MIN:g}..{options.SPEED_MAX:g} "
+                           "(default PX4_SIM_SPEED_FACTOR or 1)")
     pace.add_argument("--fast", action="store_true", help="no pacing: as fast as the autopilot answers")
     p.add_argument("--udp", action="store_true",
                    help="PX4 UDP mode: PX4 listens on 14560+N (simulator_mavlink start -u), we send first")
-    p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
-    p.add_argument("--px4-battery-port", type=int, default=None, metavar="PORT",
+    p.add_argument("--fidelity", default=None, choices=("mechanical", "first_order", "averaged", "switching"),
+                   help="override the airframe's propulsion fidelity")
+    p.add_argument("--px4-battery-port", type=options.port, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
     from sitl.monitoring import add_monitoring_arguments
     add_monitoring_arguments(p)
 
 
+class StopRequested(BaseException):
+    """SIGINT/SIGTERM before the loop runs (a BaseException, as KeyboardInterrupt: nothing catches it
+    on the way out of a compile or a bind)."""
+
+
+def _stop_on_signals(stop: threading.Event, on_stop) -> dict:
+    """Install the SIGINT/SIGTERM handlers of ``sitl run``: set ``stop`` and call ``on_stop()`` (which
+    closes the link, so a blocked ``next_step`` returns None within its poll interval). Returns the
+    handlers they replace."""
+    def handler(signum, frame):
+        stop.set()
+        on_stop(signum)
+
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
 def run_command(args: argparse.Namespace) -> int:
-    """``sitl run``: serve one autopilot until interrupted. Returns the exit code."""
+    """``sitl run``: serve one autopilot until interrupted. Returns the exit code. A stop signal ends
+    it within a second in every state: start-up (compile, bind), waiting for the autopilot, lockstep
+    wait, pacing sleep."""
+    stop = threading.Event()
+    opened: dict = {}
+
+    def on_stop(signum):
+        if "link" not in opened:              # still starting up: unwind from wherever we are
+            raise StopRequested(signum)
+        opened["link"].close()
+
+    previous = _stop_on_signals(stop, on_stop)
+    try:
+        return _serve(args, stop, opened)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
     from sitl.plant import Plant
     from sitl.sensors import Home
 
     try:
-        airframe = load_airframe(resolve_airframe_path(args.airframe))
-        speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
-        if speed is not None:
-            check_speed(speed)
-        home = Home.from_env()
-        plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-        plant.warm_up()
-        kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
-        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
-        from sitl.monitoring import attach_monitoring
         try:
-            monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
-        except Exception:
+            options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
+            airframe = load_airframe(resolve_airframe_path(args.airframe))
+            speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
+            home = Home.from_env()
+            plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+            plant.warm_up()
+            kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
+            link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+            from sitl.monitoring import attach_monitoring
+            try:
+                monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
+            except BaseException:
+                link.close()
+                raise
+        except (AirframeError, ValueError, OSError) as e:
+            print(f"sitl run: {e}", file=sys.stderr)
+            return 2
+        opened["link"] = link          # from here a stop signal closes the link instead
+        if stop.is_set():
             link.close()
-            raise
-    except (AirframeError, ValueError, OSError) as e:
-        print(f"sitl run: {e}", file=sys.stderr)
-        return 2
+    except StopRequested as e:
+        _log(f"stopped by {signal.Signals(e.args[0]).name} during start-up")
+        return 0
     pace = ("paced by the autopilot" if link.paces_itself else
             "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
-    # the handler first: whoever reads 'listening on' may stop us at once
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-        link.close()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, _stop)
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
          f"{getattr(link, 'endpoint', '?')}")
     host, port = monitoring.monitor.endpoint
     _log(f"monitoring: MAVLink sysid {monitoring.monitor.sysid} on udp:{host}:{port}; "
          f"truth log: {monitoring.log_dir or 'off'}")
     try:
-        stats = run_loop(plant, link, Pacer(speed), on_step=monitoring, clock=time.thread_time)
+        stats = run_loop(plant, link, Pacer(speed, stop=stop), on_step=monitoring, clock=time.thread_time)
     except Exception as e:          # a diverged plant or a broken link: say what, stop cleanly
         if stop.is_set():
             return 0
@@ -210,11 +252,13 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print,
-             monitoring_args=None) -> dict:
+             monitoring_args=None, fake_kw=None) -> dict:
     """``sitl demo``: the daemon and the fake PX4 (reference controller) over a real TCP socket on
     127.0.0.1; take off, hover, yaw, fly a square, land. Returns the summary (truth-based errors).
     ``monitoring_args`` (the parsed monitoring options, sitl/monitoring.py): also run the monitoring
-    link, sim parameters, scenario and truth log."""
+    link, sim parameters, scenario and truth log; its port is checked before the compile (the default
+    15600, if taken, gives way to a free one). A flight that fails (a waypoint not reached, the fake
+    PX4 timing out) returns a summary with ``completed`` False and ``failure`` saying why."""
     import numpy as np
 
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
@@ -224,6 +268,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
 
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     home = Home.from_env()
+    if monitoring_args is not None:
+        monitoring_args = _demo_monitoring_port(monitoring_args, log)
     plant = Plant(airframe, home_altitude_m=home.alt_m)
     plant.warm_up()
     link = Px4Link(airframe, port=port, home=home, log=log)
@@ -259,9 +305,12 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
 
     thread = threading.Thread(target=serve, name="sitl-daemon", daemon=True)
     thread.start()
-    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log)
+    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log, **(fake_kw or {}))
+    failure = None
     try:
         flight = fake.run(timeout_s=600.0)
+    except (TimeoutError, ConnectionError) as e:      # a failed flight: the summary says so
+        flight, failure = fake.flight, str(e)
     finally:
         link.close()
         thread.join(10.0)
@@ -269,6 +318,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
             monitoring.close()
     if "error" in result:
         raise result["error"]
+    if not track:
+        raise RuntimeError(f"demo: the daemon never stepped ({failure or 'no PX4 connected'})")
     times = np.array([t for t, *_ in track])
     pos = np.array([p for _, p, *_ in track])
     origin = pos[0]
@@ -287,8 +338,38 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         "battery_consumed_mah": float(track[-1][4]), "battery_voltage_v": float(track[-1][3]),
         "steps": stats.steps if stats else 0, "wall_s": stats.wall_s if stats else 0.0,
         "lockstep_timeouts": link.stats.lockstep_timeouts, "sensor_groups": dict(flight.groups_accepted),
-        "stale_sensors": sorted(flight.stale),
+        "stale_sensors": sorted(flight.stale), "failure": failure,
     }
+
+
+def _demo_monitoring_port(args: argparse.Namespace, log) -> argparse.Namespace:
+    """The demo's monitoring options with a port that is free now (checked before the compile): the
+    one asked for (OSError if taken), else the default 15600 or, if taken, any free one."""
+    import socket
+
+    from mavlink_bridge.monitor import default_port
+    wanted = args.monitor_port if args.monitor_port is not None else default_port(0)
+    if wanted == 0:
+        return args
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((args.monitor_host, wanted))
+            return args
+        except OSError as e:
+            if args.monitor_port is not None:
+                raise OSError(e.errno, f"monitoring port udp:{args.monitor_host}:{wanted} is taken ({e.strerror}); "
+                                       "give another --monitor-port, or 0 for any free one") from None
+    log(f"monitoring port {wanted} is taken (another daemon?); using a free one")
+    return argparse.Namespace(**{**vars(args), "monitor_port": 0})
+
+
+def exit_now(code: int) -> None:
+    """End the daemon process once it has stopped and closed its link and logs: flush and leave
+    without the interpreter's teardown (unloading numba and LLVM takes 1-2 s on a loaded machine,
+    which a stop signal must not wait for)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _log(text: str) -> None:
@@ -302,4 +383,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 
+from . import options
 from .battery import S_ENERGY
 from .scenario import ScenarioPlayer, load_scenario
 from .sim_params import build_table, parse_assignment
-from .truth_log import TruthLog, make_log_dir
+from .truth_log import DEFAULT_MAX_MB, TruthLog, make_log_dir
 from .wind import Wind
 
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
@@ -25,27 +26,34 @@ DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``sitl run`` and ``sitl demo`` for monitoring, parameters, scenario and logs."""
     g = p.add_argument_group("monitoring, sim parameters and logs")
-    g.add_argument("--monitor-port", type=int, default=None,
+    g.add_argument("--monitor-port", type=options.port_or_zero, default=None,
                    help="UDP port of the monitoring MAVLink system (default 15600 + instance; 0: any free port)")
-    g.add_argument("--monitor-host", default="127.0.0.1", help="address it binds (default 127.0.0.1)")
-    g.add_argument("--sysid", type=int, default=None, help="its MAVLink system id (default 200 + instance)")
+    g.add_argument("--monitor-host", type=options.ipv4_host, default="127.0.0.1", help="address it binds (default 127.0.0.1)")
+    g.add_argument("--sysid", type=options.ranged_int(1, 254, "a MAVLink system id"), default=None, help="its MAVLink system id (default 200 + instance)")
     g.add_argument("--monitor-out", action="append", default=[], metavar="HOST:PORT",
                    help="also stream to this address, e.g. 127.0.0.1:14550 for QGroundControl (repeatable)")
     g.add_argument("--monitor-rate", action="append", default=[], metavar="MESSAGE=HZ",
                    help="rate of one streamed message in Hz of sim time, 0 = off (repeatable)")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set a sim parameter at start, e.g. SIM_WIND_SPD=5 (repeatable; `sitl params` lists them)")
-    g.add_argument("--scenario", default=None, help="scenario file: timed parameter changes (docs/monitoring.md)")
-    g.add_argument("--log-dir", default=DEFAULT_LOG_BASE,
+    g.add_argument("--scenario", type=options.nonempty, default=None, help="scenario file: timed parameter changes (docs/monitoring.md)")
+    g.add_argument("--log-dir", type=options.nonempty, default=DEFAULT_LOG_BASE,
                    help=f"write the truth log of this run into a new directory under this one (default {DEFAULT_LOG_BASE})")
     g.add_argument("--no-log", action="store_true", help="write no truth log")
-    g.add_argument("--log-rate", type=float, default=50.0, help="truth.csv rows per second of sim time (0: every step)")
+    g.add_argument("--log-rate", type=options.ranged_float(0.0, 100000.0, "a rate in Hz"), default=50.0, help="truth.csv rows per second of sim time (0: every step)")
+    g.add_argument("--log-max-mb", type=options.ranged_float(0.0, 1e7, "megabytes"), default=DEFAULT_MAX_MB,
+                   help=f"cap of the truth log's size; logging stops there, the vehicle flies on "
+                        f"(default {DEFAULT_MAX_MB:g} MB, about 8.7 h of sim time; 0: no cap)")
 
 
 def _address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
+    try:
+        host = options.ipv4_host(host)
+    except argparse.ArgumentTypeError:
+        host = ""
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"--monitor-out {text!r}: expected HOST:PORT, e.g. 127.0.0.1:14550")
+        raise ValueError(f"--monitor-out {text!r}: expected IPV4:PORT, e.g. 127.0.0.1:14550")
     return host, int(port)
 
 
@@ -54,7 +62,8 @@ class Monitoring:
 
     def __init__(self, plant, *, instance: int = 0, home=None, link=None, port: int | None = None,
                  host: str = "127.0.0.1", sysid: int | None = None, params=(), scenario=None,
-                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, rates=None, targets=(), log=print):
+                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, log_max_mb: float = DEFAULT_MAX_MB,
+                 rates=None, targets=(), log=print):
         from mavlink_bridge import monitor
 
         self.plant = plant
@@ -71,7 +80,8 @@ class Monitoring:
         self.truth_log = None
         if log_dir:
             self.truth_log = TruthLog(make_log_dir(log_dir, plant.airframe.name, instance), plant,
-                                      rate_hz=log_rate_hz, info={"instance": instance, "sysid": sysid})
+                                      rate_hz=log_rate_hz, info={"instance": instance, "sysid": sysid},
+                                      max_bytes=log_max_mb * 1e6 if log_max_mb else None, warn=log)
         try:
             self.monitor = monitor.MonitorLink(
                 plant.airframe, home=home, params=self.table, port=port, host=host, sysid=sysid, rates=rates,
@@ -136,4 +146,5 @@ def attach_monitoring(plant, args: argparse.Namespace, *, home=None, link=None, 
     return Monitoring(plant, instance=getattr(args, "instance", 0), home=home, link=link, port=args.monitor_port,
                       host=args.monitor_host, sysid=args.sysid, params=args.param, scenario=args.scenario,
                       log_dir=None if args.no_log else args.log_dir, log_rate_hz=args.log_rate,
+                      log_max_mb=args.log_max_mb,
                       rates=parse_rates(args.monitor_rate), targets=[_address(a) for a in args.monitor_out], log=log)

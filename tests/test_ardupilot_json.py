@@ -1,6 +1,6 @@
 """ArduPilot SITL JSON link: packet layouts, reply framing, lockstep (resend/restart), bad packets.
 
-Layouts and parser rules: /work/shared/reference/autopilot-protocols.md section 2 and
+Layouts and parser rules: ../shared/reference/autopilot-protocols.md (beside the checkout) section 2 and
 ardupilot-sitl-notes.md section 3. Real UDP on 127.0.0.1 throughout.
 """
 from __future__ import annotations
@@ -231,9 +231,11 @@ def test_link_is_an_autopilot_link_bound_to_loopback(link):
 
 
 def test_make_link_binds_9002_plus_10_n(tri):
-    lk = make_link(tri, instance=7)
+    from sitl.flight_test import free_instance
+    n = free_instance("ardupilot")
+    lk = make_link(tri, instance=n)
     try:
-        assert lk.address == ("127.0.0.1", 9072)
+        assert lk.address == ("127.0.0.1", 9002 + 10 * n)
     finally:
         lk.close()
 
