@@ -550,7 +550,7 @@ def read_text_file(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> str:
                                                      " (a device, pipe or socket)"))
         data = f.read(max_bytes + 1)
     if len(data) > max_bytes:
-        raise ValueError(f"larger than {max_bytes} bytes: not an airframe or scenario file")
+        raise ValueError(f"larger than {max_bytes} bytes: not the file expected here")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as e:

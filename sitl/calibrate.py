@@ -43,7 +43,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from . import propulsion
-from .airframe import parse_airframe
+from .airframe import parse_airframe, read_text_file
 from .atmosphere import isa
 from .bldc_motor import ripple_coefficient
 from .esc import CURVE_POINTS
@@ -528,7 +528,7 @@ def _set_key(block: str, key: str, value: str) -> str:
 def airframe_text(cal: Calibration, base_path: Path, name: str, command: str, summary: list[str]) -> str:
     """The base airframe with its [propeller], [motor], [esc] replaced, [airframe] renamed and a
     marked header block (the command and its summary) at the top."""
-    base_text = Path(base_path).read_text()
+    base_text = read_text_file(base_path)
 
 
     base = parse_airframe(tomllib.loads(base_text), base_path)
@@ -705,25 +705,26 @@ def plot(cal: Calibration, validation: list[dict], path: Path) -> None:
 
 # --- the command ---------------------------------------------------------------------------------
 def add_arguments(p) -> None:
+    from . import options
     p.add_argument("csv", nargs="+", help="thrust-stand CSV files (RCbenchmark/Tyto exports or plain CSV), fitted together")
-    p.add_argument("--kv", type=float, required=True, help="the motor's nameplate KV (rpm/V)")
-    p.add_argument("--poles", type=int, required=True, help="magnet poles (e.g. 14 for a 12N14P motor)")
-    p.add_argument("--diameter-m", type=float, required=True, help="propeller diameter (m)")
-    p.add_argument("--blades", type=int, default=2, help="propeller blade count (default 2)")
+    p.add_argument("--kv", type=options.ranged_float(1.0, 1e5, "a KV (rpm/V)"), required=True, help="the motor's nameplate KV (rpm/V)")
+    p.add_argument("--poles", type=options.ranged_int(2, 100, "a pole count"), required=True, help="magnet poles (e.g. 14 for a 12N14P motor)")
+    p.add_argument("--diameter-m", type=options.ranged_float(0.01, 5.0, "a diameter (m)"), required=True, help="propeller diameter (m)")
+    p.add_argument("--blades", type=options.ranged_int(2, 8, "a blade count"), default=2, help="propeller blade count (default 2)")
     p.add_argument("--base", default=None,
                    help="airframe whose motor/ESC/propeller sections are replaced (default: the shipped one with the "
                         "nearest propeller diameter)")
-    p.add_argument("--out", required=True, help="the airframe file to write")
+    p.add_argument("--out", type=options.nonempty, required=True, help="the airframe file to write")
     p.add_argument("--validate", nargs="+", default=[], metavar="CSV",
                    help="files of the same motor and propeller to predict (not fitted)")
     p.add_argument("--validate-propeller", nargs="+", action="append", default=[], metavar="CSV",
                    help="another propeller on this motor: its propeller refitted on the first file (motor and ESC "
                         "kept), the others predicted (repeatable)")
-    p.add_argument("--esc-range-us", type=float, nargs=2, default=(1000.0, 2000.0), metavar=("LO", "HI"),
+    p.add_argument("--esc-range-us", type=options.ranged_float(500.0, 2500.0, "a pulse width (us)"), nargs=2, default=(1000.0, 2000.0), metavar=("LO", "HI"),
                    help="the ESC's calibrated throttle range (default 1000 2000)")
-    p.add_argument("--pwm-frequency-hz", type=float, default=ASSUMED["pwm_frequency_hz"],
+    p.add_argument("--pwm-frequency-hz", type=options.ranged_float(1000.0, 200000.0, "a PWM frequency (Hz)"), default=ASSUMED["pwm_frequency_hz"],
                    help=f"the ESC's PWM frequency (default {ASSUMED['pwm_frequency_hz']:g}, assumed)")
-    p.add_argument("--inductance-h", type=float, default=None,
+    p.add_argument("--inductance-h", type=options.ranged_float(1e-7, 1.0, "an inductance (H)"), default=None,
                    help="phase-to-phase inductance if known (default: tau_e R, assumed)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--plot", default=None, metavar="PNG", help="measured against modelled rpm, current, thrust")

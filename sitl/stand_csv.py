@@ -25,6 +25,7 @@ Rows dropped (``StandFile.dropped``, each with its reason):
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 import unicodedata
@@ -33,9 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .airframe import read_text_file
 from .atmosphere import STANDARD_GRAVITY_M_S2
 
 G = STANDARD_GRAVITY_M_S2
+MAX_STAND_CSV_BYTES = 64 << 20   # an hour of a 1585's ramp log at 100 Hz; /dev/zero is not one
 THRUST_UNITS_N = {"n": 1.0, "kgf": G, "kg": G, "gf": G / 1000.0, "g": G / 1000.0, "lbf": 4.4482216152605,
                   "ozf": 0.27801385095378}
 TORQUE_UNITS_NM = {"n.m": 1.0, "nm": 1.0, "n-m": 1.0, "n.cm": 0.01, "kgf.m": G, "kgf.cm": G / 100.0,
@@ -142,12 +145,12 @@ def read_stand_csv(path: str | Path, esc_range_us: tuple[float, float] = (1000.0
     throttle = (esc_us - lo) / (hi - lo) for esc_range_us = (lo, hi), the ESC's calibrated range."""
     path = Path(path)
     try:
-        with open(path, encoding="utf-8-sig", newline="") as f:
-            reader = csv.DictReader(f)
-            fmt, mapping, factors = _map_columns(reader.fieldnames or [], path)
-            records = list(reader)
-    except UnicodeDecodeError as e:
-        raise StandCsvError(f"{path}: not UTF-8 text ({e})") from None
+        text = read_text_file(path, MAX_STAND_CSV_BYTES).removeprefix("\ufeff")
+    except ValueError as e:
+        raise StandCsvError(f"{path}: {e}") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    fmt, mapping, factors = _map_columns(reader.fieldnames or [], path)
+    records = list(reader)
     lo, hi = esc_range_us
     rows = []
     for k, rec in enumerate(records):

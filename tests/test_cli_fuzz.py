@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+STAND_CSV = ROOT.parent / "shared" / "data" / "thrust_stand" / "a1_11.csv"
 NUMBERS = ["-1", "0", "-0.0", "1e309", "99999999999999999999", "nan", "inf", "-inf", "", "x"]
 # {} is replaced by the case's scratch folder
 PATHS = ["", "{}", "{}/latin1-\udcff.toml", "/dev/zero", "{}/missing.toml", "{}/latin1.toml", "-1", "nan"]
@@ -31,7 +32,9 @@ RUNS_IF_ACCEPTED = {"demo": {"--log-dir", "--monitor-host"}}
 BASE = {"run": ["--airframe", "quad_x", "--monitor-port", "0", "--fast"],
         "demo": ["--airframe", "quad_x", "--monitor-port", "0", "--no-log", "--fast"],
         "trim": [], "bench": ["--no-lockstep"], "thrust-stand": [], "params": [], "plot": ["{}"],
-        "px4-airframe": [], "ardupilot-params": ["--check"], "airframe check": ["quad_x"]}
+        "px4-airframe": [], "ardupilot-params": ["--check"], "airframe check": ["quad_x"],
+        # options as --name=value, so that a fuzzed positional keeps them (and _without drops them)
+        "calibrate": [str(STAND_CSV), "--kv=2600", "--poles=14", "--diameter-m=0.127", "--out={}/out.toml"]}
 
 
 def _commands(parser: argparse.ArgumentParser, prefix=()):
@@ -81,6 +84,8 @@ def _without(base: list[str], option: str) -> list[str]:
             skip = False
         elif a == option:
             skip = True
+        elif a.startswith(option + "="):
+            continue
         else:
             out.append(a)
     return out
@@ -146,6 +151,23 @@ def _run_driver(workdir: Path, selected: list[dict], timeout_s: float) -> list[d
     return results
 
 
+WARM_UP = """
+from mavlink_bridge.px4 import Px4Link
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.plant import Plant
+airframe = load_airframe(resolve_airframe_path("quad_x"))
+Plant(airframe).warm_up()
+Px4Link(airframe, port=0, log=lambda s: None).close()
+"""
+
+
+def _compile_first() -> None:
+    """Compile (or load) what the cases run - the plant kernel, the PX4 codec - before the drivers'
+    time-outs start: on a cold cache of a loaded 2-core machine that takes minutes, and a time-out
+    must catch a hang, not a compile."""
+    subprocess.run([sys.executable, "-c", WARM_UP], cwd=ROOT, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
 def _scratch(tmp_path) -> str:
     d = tmp_path / "scratch"
     d.mkdir()
@@ -162,6 +184,7 @@ def test_every_option_of_every_subcommand_with_nonsense_gives_a_message_not_a_tr
     assert {c["command"] for c in all_cases} >= {"run", "demo", "trim", "bench", "airframe check", "plot"}
     assert len(all_cases) > 300
     halves = [all_cases[0::2], cases(scratch, second)[1::2]]         # two drivers, one per core
+    _compile_first()
     results: list = []
     failures: list = []
 
