@@ -10,7 +10,9 @@ and ardupilot-sitl-notes.md sections 3-4 (what ArduCopter does at run time).
   about (rate-limited) and dropped.
 - Lockstep by frame_count (protocols 2.4): ArduPilot increments it only after a valid reply, so the
   same value again means our reply was lost or rejected: resend the cached reply, do not step. A
-  lower value means ArduPilot restarted: reset the plant. Each new frame advances 1/frame_rate.
+  lower value of at most RESTART_MAX_FRAME_COUNT means ArduPilot restarted: reset the plant; a lower
+  one above that (``stale_frame``) or a jump of more than MAX_FRAME_JUMP (``frame_jump``) is refused,
+  counted in ``stats.refused`` and not answered. Each new frame advances 1/frame_rate.
   ArduPilot paces itself (``--speedup``); this link never sleeps.
 - Reply: ``"\\n" + json + "\\n"`` because the parser reads only the text between the last two
   newlines (else the first datagram is lost); compact separators because each value is read at
@@ -34,6 +36,7 @@ from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
 from sitl.types import ActuatorCommands, Truth
 
+from .link import RateLimitedWarning as _RateLimitedWarning
 from .link import StepRequest
 
 _logger = logging.getLogger(__name__)
@@ -44,8 +47,13 @@ PACKET_FORMATS = {MAGIC_16: struct.Struct("<HHI16H"), MAGIC_32: struct.Struct("<
 PACKET_SIZES = {fmt.size: magic for magic, fmt in PACKET_FORMATS.items()}     # 40 -> 18458, 72 -> 29569
 RPM_CHANNELS = 4                 # rpm.rpm_1..rpm_4, ESC (= SERVOn) order, where ArduPilot accepts it
 RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
-WARN_INTERVAL_S = 5.0
 POLL_S = 0.2                     # how often a blocked next_step looks at close()
+# ArduPilot numbers its frames from 0 and counts on only after our reply (protocols 2.4): a restarted one
+# sends 0 (at most a few, for slack) until answered, and a running one never skips more than a frame or
+# two. Anything else cannot come from ArduPilot and is refused, so that it never resets the plant or
+# makes the next real frame look stale.
+RESTART_MAX_FRAME_COUNT = 10
+MAX_FRAME_JUMP = 100
 
 
 def ardupilot_port(instance: int) -> int:
@@ -184,28 +192,11 @@ class LinkStats:
     resets: int = 0
     skipped_frames: int = 0
     malformed: dict[str, int] = field(default_factory=dict)
+    refused: dict[str, int] = field(default_factory=dict)      # well-formed, but not a frame ArduPilot sends
 
     @property
     def malformed_total(self) -> int:
         return sum(self.malformed.values())
-
-
-class _RateLimitedWarning:
-    """At most one log line per reason every WARN_INTERVAL_S, with the count since the last line."""
-
-    def __init__(self, say, interval_s: float = WARN_INTERVAL_S):
-        self.say = say
-        self.interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._pending: dict[str, int] = {}
-
-    def __call__(self, reason: str, message: str) -> None:
-        now = time.monotonic()
-        self._pending[reason] = self._pending.get(reason, 0) + 1
-        if now - self._last.get(reason, -math.inf) >= self.interval_s:
-            n = self._pending.pop(reason)
-            self.say(message + (f" ({n} such events since the last warning)" if n > 1 else ""))
-            self._last[reason] = now
 
 
 class ArduPilotJsonLink:
@@ -285,6 +276,10 @@ class ArduPilotJsonLink:
             self._closed = True
             self._sock.close()
 
+    def refusals(self) -> dict[str, int]:
+        """Datagrams dropped, by reason (malformed or refused; mavlink_bridge.link)."""
+        return {**self.stats.malformed, **self.stats.refused}
+
     # -- protocol ------------------------------------------------------------------------------
     def _handle(self, data: bytes, addr) -> StepRequest | None:
         """One datagram -> a StepRequest, or None when it was dropped or answered by a resend."""
@@ -300,6 +295,13 @@ class ArduPilotJsonLink:
         self.stats.channels = len(pkt.pwm_us)
         reset = False
         if self._last_frame is not None:
+            refused = ("stale_frame" if self._last_frame > pkt.frame_count > RESTART_MAX_FRAME_COUNT else
+                       "frame_jump" if pkt.frame_count > self._last_frame + MAX_FRAME_JUMP else None)
+            if refused:
+                self.stats.refused[refused] = self.stats.refused.get(refused, 0) + 1
+                self._warn(refused, f"refused a servo packet from {addr[0]}:{addr[1]}: frame_count "
+                                    f"{pkt.frame_count} after {self._last_frame} ({refused})")
+                return None
             if pkt.frame_count == self._last_frame:
                 # our reply was lost or rejected: answer again, same state (protocols 2.4)
                 self.stats.resends += 1

@@ -22,11 +22,16 @@ daemon then puts the plant back on the ground before stepping. ``None`` means sh
 ``paces_itself`` is True for ArduPilot (its ``--speedup`` paces, the simulator must never sleep,
 autopilot-protocols.md §2.4) and False for PX4 (the simulator paces, §1.8 step 4).
 
+``refusals()`` (optional): what the link refused, by reason ({"future_time": 3, ...}); the daemon's stop
+line and the monitoring link (SYS_STATUS errors_count1, a STATUSTEXT when refusals start) report it.
+
 ``wants_real_time`` (optional, default False): a link may set it while it has no lockstep partner yet,
 so the daemon paces at real time even in ``--fast`` mode (PX4 start-up, px4-sitl-notes.md §2.5).
 """
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -57,3 +62,47 @@ class AutopilotLink(Protocol):
     def close(self) -> None:
         """Release sockets; idempotent."""
         ...
+
+
+WARN_INTERVAL_S = 5.0
+MAX_INTERVAL_US = 60_000_000            # a message at least once a minute
+
+
+class RateLimitedWarning:
+    """At most one log line per reason every WARN_INTERVAL_S, with the count since the last line."""
+
+    def __init__(self, say, interval_s: float = WARN_INTERVAL_S):
+        self.say = say
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._pending: dict[str, int] = {}
+
+    def __call__(self, reason: str, message: str) -> None:
+        now = time.monotonic()
+        self._pending[reason] = self._pending.get(reason, 0) + 1
+        if now - self._last.get(reason, -math.inf) >= self.interval_s:
+            n = self._pending.pop(reason)
+            self.say(message + (f" ({n} such events since the last warning)" if n > 1 else ""))
+            self._last[reason] = now
+
+
+def message_interval_us(param2: float, default_us: int) -> int | None:
+    """MAV_CMD_SET_MESSAGE_INTERVAL's param2 (mavlink.io "Message Rates": -1 disables the stream, 0
+    restores its default, > 0 is the interval in us) -> the interval to use, 0 meaning off; None for a
+    value the command does not define (NaN, below -1, between -1 and 0 or 0 and 1 us, i.e. 0.4 or -0.5,
+    or above a minute), which the caller refuses (MAV_RESULT_DENIED) and leaves the stream as it was."""
+    if not math.isfinite(param2):
+        return None
+    if param2 == -1:
+        return 0
+    if param2 == 0:
+        return default_us
+    if 1 <= param2 <= MAX_INTERVAL_US:
+        return round(param2)
+    return None
+
+
+def format_refusals(refusals: dict[str, int]) -> str:
+    """{"future_time": 3, "stale_time": 1} -> "4 (future_time 3, stale_time 1)"; "0" when none."""
+    total = sum(refusals.values())
+    return f"{total} ({', '.join(f'{k} {v}' for k, v in sorted(refusals.items()))})" if total else "0"

@@ -30,7 +30,8 @@ QGroundControl's MAVLink Inspector and MAVProxy's ``graph NAMED_VALUE_FLOAT[SRV1
 plot it.
 
 Commands (COMMAND_LONG or COMMAND_INT, each answered with COMMAND_ACK): SET_MESSAGE_INTERVAL
-(param2 -1 stops, 0 restores the default, > 0 the interval in us), GET_MESSAGE_INTERVAL (answered
+(param2 -1 stops, 0 restores the default, 1 us .. 60 s the interval; anything else, e.g. 0.4 or -0.5,
+is DENIED and the stream keeps its interval: link.message_interval_us), GET_MESSAGE_INTERVAL (answered
 with MESSAGE_INTERVAL), REQUEST_MESSAGE (sent at the next step); anything else UNSUPPORTED.
 Parameters (sitl/sim_params.py): PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by index or name) and
 PARAM_SET, each answered with PARAM_VALUE (type REAL32 for every parameter). A PARAM_SET that is
@@ -40,25 +41,41 @@ ground stations stop asking.
 Messages addressed to another system are ignored; datagrams that do not parse as MAVLink are
 counted (``stats.malformed``) and dropped.
 
+Signing (MAVLink 2 message signing, ``key``: 32 bytes, e.g. :func:`signing_key` of a passphrase, as
+MAVProxy's ``signing setup``): everything we send is signed; PARAM_SET, COMMAND_LONG, COMMAND_INT
+and SETUP_SIGNING (STATE_CHANGING) are acted on only when signed with the key, with a timestamp
+newer than the last one of that (link id, system, component) stream and not more than a minute
+older than ours for a new stream. Refusals are counted by reason in ``stats.refused`` (``unsigned``,
+``bad_signature``, ``old_timestamp``), reported to the sender in a STATUSTEXT (at most one a second)
+and in SYS_STATUS errors_count2. Reading (HEARTBEAT, PARAM_REQUEST_*, MISSION_REQUEST_LIST) needs
+no signature: the stream is public to every peer anyway.
+
+Health (``link_refusals``, the autopilot link's refusals by reason, mavlink_bridge.link): SYS_STATUS
+errors_count1 carries their total and a STATUSTEXT (WARNING) names them when they start or grow (at
+most one every WARN_INTERVAL_S); SYS_STATUS errors_comm counts the malformed datagrams here.
+
 Threads: ``publish`` runs on the daemon thread; a receiver thread answers requests at once (so
 parameters can be read and set while the autopilot is not stepping) and sends a HEARTBEAT every
 wall-clock second while sim time stands still.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import select
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from mavlink_bridge.link import (WARN_INTERVAL_S, RateLimitedWarning, format_refusals,  # noqa: E402
+                                 message_interval_us)
 from mavlink_bridge.esc_messages import (ESC_CONNECTION_TYPE_PPM, ESC_FAILURE_GENERIC, ESC_INFO,  # noqa: E402
                                          ESC_INFO_ID, ESC_STATUS, ESC_STATUS_ID, INT16_MAX)
 from sitl.rotations import euler_from_quaternion  # noqa: E402
@@ -83,6 +100,47 @@ MESSAGE_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATER
                "GLOBAL_POSITION_INT": 33, "BATTERY_STATUS": 147, "ESC_STATUS": ESC_STATUS_ID,
                "ESC_INFO": ESC_INFO_ID, "NAMED_VALUE_FLOAT": 251, "WIND_COV": 231}
 NAMES_BY_ID = {v: k for k, v in MESSAGE_IDS.items()}
+STATE_CHANGING = frozenset({mavlink.MAVLINK_MSG_ID_PARAM_SET, mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
+                            mavlink.MAVLINK_MSG_ID_COMMAND_INT, mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
+SIGNING_EPOCH_UNIX_S = 1420070400            # MAVLink 2 signing timestamps: 10 us units since 2015-01-01
+NEW_STREAM_SLACK = 6_000_000                 # a new stream may start up to a minute behind us (pymavlink)
+
+
+def signing_key(passphrase: str) -> bytes:
+    """The 32-byte signing key of a passphrase: SHA-256 of it, as MAVProxy's ``signing setup``."""
+    if not passphrase:
+        raise ValueError("empty signing passphrase")
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def signing_timestamp(now_s: float | None = None) -> int:
+    """Now in MAVLink 2 signing units (10 us since 2015-01-01 00:00 UTC)."""
+    return int(((time.time() if now_s is None else now_s) - SIGNING_EPOCH_UNIX_S) * 1e5)
+
+
+class _SigningParser(mavlink.MAVLink):
+    """pymavlink's parser with its signature check in the safe order: the signature first, then the
+    timestamp. pymavlink's own check stores a frame's timestamp before comparing its signature, so one
+    forged frame with a far-future timestamp would lock the real client out; this one only remembers
+    timestamps of frames signed with the key. ``refusal`` says why the last check failed."""
+
+    refusal = ""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        sig = self.signing
+        if hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            self.refusal = "bad_signature"
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sig.stream_timestamps.get(stream)
+        if (timestamp <= last) if last is not None else (timestamp + NEW_STREAM_SLACK < sig.timestamp):
+            self.refusal = "old_timestamp"
+            return False
+        sig.stream_timestamps[stream] = timestamp
+        sig.timestamp = max(sig.timestamp, timestamp)
+        return True
 
 
 def default_port(instance: int) -> int:
@@ -135,6 +193,7 @@ class MonitorStats:
     sent: int = 0
     param_sets: int = 0
     param_refused: int = 0
+    refused: dict = field(default_factory=dict)      # state-changing messages refused, by signing reason
 
 
 @dataclass
@@ -149,8 +208,11 @@ class MonitorLink:
 
     def __init__(self, airframe, *, home: Home | None = None, params: ParamTable | None = None, port: int = 0,
                  host: str = "127.0.0.1", sysid: int = SYSID_BASE, rates: dict[str, float] | None = None,
-                 targets=(), faults=None, energy_j=None, tlog=None):
+                 targets=(), faults=None, energy_j=None, tlog=None, key: bytes | None = None,
+                 link_refusals=None, log=None):
         check_identity(sysid, port)
+        if key is not None and len(key) != 32:
+            raise ValueError(f"monitor signing key: {len(key)} bytes, expected 32")
         self.airframe = airframe
         self.n_rotors = len(airframe.rotors)
         self.home = home or Home()
@@ -162,6 +224,18 @@ class MonitorLink:
         self.tlog = tlog                      # callable(frame bytes, sim time us), optional
         self.stats = MonitorStats()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
+        self.key = key
+        self._signing = mavlink.MAVLinkSigning()      # receive side, shared by the per-datagram parsers
+        if key is not None:
+            self.mav.signing.secret_key = self._signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = self._signing.timestamp = signing_timestamp()
+            self._signing.allow_unsigned_callback = self._allow_unsigned
+        self.link_refusals = link_refusals            # callable: the autopilot link's refusals by reason
+        self._reported_refusals = 0
+        self._last_refusal_text = -math.inf
+        self._last_refusal_reply = -math.inf
+        self._warn = RateLimitedWarning(log) if log is not None else None
         self.mav_type = MAV_TYPES.get(self.n_rotors, mavlink.MAV_TYPE_GENERIC)
         self.streams: dict[str, _Stream] = {}
         all_rates = dict(DEFAULT_RATES_HZ, **(rates or {}))
@@ -240,7 +314,19 @@ class MonitorLink:
         yield self.mav.sys_status_encode(
             0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
             _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
-            _scaled_int(tr.battery_soc, 100, 0, 100, -1), 0, min(self.stats.malformed, UINT16_MAX), 0, 0, 0, 0)
+            _scaled_int(tr.battery_soc, 100, 0, 100, -1), 0, min(self.stats.malformed, UINT16_MAX),
+            min(sum(self._report_link_refusals().values()), UINT16_MAX), min(sum(self.stats.refused.values()), UINT16_MAX),
+            0, 0)
+
+    def _report_link_refusals(self) -> dict:
+        """The autopilot link's refusals; a STATUSTEXT when they started or grew (rate-limited)."""
+        refusals = self.link_refusals() if self.link_refusals is not None else {}
+        total = sum(refusals.values())
+        now = time.monotonic()
+        if total > self._reported_refusals and now - self._last_refusal_text >= WARN_INTERVAL_S:
+            self._reported_refusals, self._last_refusal_text = total, now
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"link refused {format_refusals(refusals)}")
+        return refusals
 
     def _msg_attitude(self, tr: Truth):
         roll, pitch, yaw = euler_from_quaternion(tr.quaternion_wxyz)
@@ -337,8 +423,9 @@ class MonitorLink:
                 self._send_stream("HEARTBEAT", self._truth)
 
     def _datagram(self, data: bytes, addr) -> None:
-        parser = mavlink.MAVLink(None)
+        parser = _SigningParser(None)
         parser.robust_parsing = True
+        parser.signing = self._signing
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:                      # pymavlink raises on some corrupt frames despite robust parsing
@@ -347,6 +434,10 @@ class MonitorLink:
         if not msgs:                           # garbage, or a truncated frame
             self.stats.malformed += 1
         for m in msgs:
+            if m.get_type() == "BAD_DATA" and getattr(m, "reason", "") == "Invalid signature":
+                self._refuse_unsigned(m, parser.refusal or "unsigned", addr)
+                parser.refusal = ""
+                continue
             if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
                 self.stats.malformed += 1
                 continue
@@ -361,6 +452,26 @@ class MonitorLink:
                 self._handle(m, addr)
             except Exception:                  # a message we cannot act on must not end the receiver
                 self.stats.malformed += 1
+
+    @staticmethod
+    def _allow_unsigned(parser, msg_id: int) -> bool:
+        """pymavlink asks this for a frame without a valid signature: only what changes nothing passes."""
+        if msg_id in STATE_CHANGING:
+            return False
+        parser.refusal = ""
+        return True
+
+    def _refuse_unsigned(self, bad, reason: str, addr) -> None:
+        """A state-changing message without a valid signature: counted, logged and the sender told (1/s)."""
+        self.stats.refused[reason] = self.stats.refused.get(reason, 0) + 1
+        msg_id = int.from_bytes(bytes(bad.data[7:10]), "little") if len(bad.data) >= 10 else -1
+        if self._warn is not None:
+            self._warn(reason, f"monitoring: refused message {msg_id} from {addr[0]}:{addr[1]}: {reason} "
+                               f"(signing is on; {format_refusals(self.stats.refused)} refused so far)")
+        now = time.monotonic()
+        if now - self._last_refusal_reply >= 1.0:
+            self._last_refusal_reply = now
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"refused msg {msg_id}: {reason} (signing on)", addr)
 
     def _for_us(self, m) -> bool:
         return getattr(m, "target_system", 0) in (0, self.sysid)
@@ -437,11 +548,12 @@ class MonitorLink:
                 result = mavlink.MAV_RESULT_ACCEPTED
         self._send(self.mav.command_ack_encode(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()), addr)
 
-    def _set_interval(self, name: str, interval_us: float) -> int:
+    def _set_interval(self, name: str, param2: float) -> int:
         s = self.streams[name]
-        if not math.isfinite(interval_us) or interval_us < -1 or interval_us > 60e6:
+        interval_us = message_interval_us(param2, s.default_us)
+        if interval_us is None:
             return mavlink.MAV_RESULT_DENIED
-        s.interval_us = 0 if interval_us == -1 else s.default_us if interval_us == 0 else round(interval_us)
+        s.interval_us = interval_us
         s.next_us = 0
         return mavlink.MAV_RESULT_ACCEPTED
 

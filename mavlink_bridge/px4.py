@@ -25,8 +25,17 @@ Contract: autopilot-protocols.md §1 and px4-sitl-notes.md §2-3 (PX4 v1.16). In
   1 s wait cannot happen (§5.2, gazebo-classic #1091); unlike Gazebo we also wait while disarmed, or
   ``--fast`` would flood a disarmed PX4 with sensor data. Our own addition (§6.3): controls older
   than 0.2 s of sim time stop the motors.
+- Refused, counted by reason (``stats.refused``, ``refusals()``) and logged (rate-limited), never
+  adopted: a HIL_ACTUATOR_CONTROLS whose time_usec lies after the newest HIL_SENSOR we sent
+  (``future_time``: PX4 answers with the time of one it got, px4-sitl-notes §3) or before the
+  controls already adopted (``stale_time``). So one bad frame (t + 10 s, 2^62) can neither step the
+  plant nor make the later, correct frames look stale. A SET_MESSAGE_INTERVAL that the command does
+  not define (0.4 us, -0.5 us, NaN; ``link.message_interval_us``) is refused (``bad_interval``) and the
+  stream keeps its interval; malformed frames are ``malformed_frame``.
 - Sessions: a new TCP connection (or in UDP mode a second HEARTBEAT, i.e. a restarted PX4) starts a
-  session: the step after it has ``reset=True`` so the daemon puts the plant back on the ground
+  session; a new TCP connection takes over from the current one once that has sent nothing for
+  SILENT_CLIENT_S (a restarted PX4 reconnects while its old socket is silent; a client that connects
+  and sends nothing never holds the only slot): the step after it has ``reset=True`` so the daemon puts the plant back on the ground
   (EKF2 does not survive jumps, §5.13). TCP EOF or reset, or in UDP mode 1 s without any message
   once lockstep was engaged, ends it; in TCP mode ``next_step`` then blocks until the next PX4.
 """
@@ -46,7 +55,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mavlink_bridge import px4_wire  # noqa: E402
-from mavlink_bridge.link import StepRequest  # noqa: E402
+from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.sensors import (HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, Home, MapProjection, SensorConfig,  # noqa: E402
                           SensorSample, SensorSuite)
@@ -63,6 +72,7 @@ FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
 STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
+SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
 SEND_TIMEOUT_S = 5.0
 _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
             "specific_force_frd_m_s2", "acceleration_ned_m_s2", "wind_ned_m_s")
@@ -226,15 +236,16 @@ class LinkStats:
     sensor_messages: int = 0
     gps_messages: int = 0
     state_messages: int = 0
-    actuator_messages: int = 0
-    stale_actuator_messages: int = 0
+    actuator_messages: int = 0       # every HIL_ACTUATOR_CONTROLS received; minus the refused ones: adopted
     malformed_frames: int = 0
     other_messages: int = 0
     lockstep_timeouts: int = 0
     stale_control_stops: int = 0
     non_finite_controls: int = 0
     heartbeats: int = 0
+    replaced_connections: int = 0    # silent clients dropped for a new connection
     messages_by_type: dict = field(default_factory=dict)
+    refused: dict = field(default_factory=dict)     # reason -> messages refused (module docstring)
 
 
 class _Tcp:
@@ -249,10 +260,12 @@ class _Tcp:
             self.server.close()
             raise OSError(f"cannot listen on TCP {host}:{port} for PX4: {e.strerror} "
                           f"(another simulator on this instance? use --instance N)") from None
-        self.server.listen(1)
+        self.server.listen(2)
         self.address = self.server.getsockname()
         self.conn: socket.socket | None = None
         self.blocked_s = 0.0             # wall time spent waiting for PX4's bytes
+        self.watch_server = False        # recv also looks for a new connection (the link sets it)
+        self.newcomer = False            # one is waiting to be accepted
 
     def describe(self) -> str:
         return f"tcp://{self.address[0]}:{self.address[1]} (PX4 connects: simulator_mavlink start -c {self.address[1]})"
@@ -286,11 +299,13 @@ class _Tcp:
 
     def recv(self, timeout_s: float) -> bytes | None:
         """Bytes (maybe empty on timeout), or None when PX4 closed the connection."""
-        if timeout_s > 0:
+        if timeout_s > 0 or self.watch_server:
             t0 = time.perf_counter()
-            r, _, _ = select.select([self.conn], [], [], timeout_s)
+            r, _, _ = select.select([self.conn, self.server] if self.watch_server else [self.conn], [], [],
+                                    max(timeout_s, 0.0))
             self.blocked_s += time.perf_counter() - t0
-            if not r:
+            self.newcomer = self.server in r
+            if self.conn not in r:
                 return b""
         try:
             data = self.conn.recv(65536)
@@ -301,6 +316,7 @@ class _Tcp:
         return data if data else None
 
     def drop(self) -> None:
+        self.watch_server = self.newcomer = False
         if self.conn is not None:
             self.conn.close()
             self.conn = None
@@ -406,6 +422,7 @@ class Px4Link:
         self._new_session()
         self._session_heartbeats = 0
         self._pending_reset = False
+        self._warn = RateLimitedWarning(log)
 
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the per-step codec before PX4 can connect: a PX4 that
@@ -494,6 +511,17 @@ class Px4Link:
             if self.battery is not None:
                 self.battery.close()
 
+    def refusals(self) -> dict[str, int]:
+        """What was dropped, by reason (module docstring; mavlink_bridge.link)."""
+        out = dict(self.stats.refused)
+        if self.stats.malformed_frames:
+            out["malformed_frame"] = self.stats.malformed_frames
+        return out
+
+    def _refuse(self, reason: str, message: str) -> None:
+        self.stats.refused[reason] = self.stats.refused.get(reason, 0) + 1
+        self._warn(reason, f"refused {message} ({reason}; {sum(self.stats.refused.values())} refused so far)")
+
     # -- sessions ------------------------------------------------------------------------------
     def _new_session(self, keep_time: bool = False) -> None:
         """Fresh lockstep state; PX4 time restarts at one step unless a running PX4 already saw ours."""
@@ -531,7 +559,10 @@ class Px4Link:
         must_wait = self._lockstep and self._sent_time_us > 0
         deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
         while True:
-            remaining = deadline - time.monotonic() if must_wait else 0.0
+            now = time.monotonic()
+            remaining = deadline - now if must_wait else 0.0
+            if not self.udp:
+                self.transport.watch_server = now - self._last_rx_wall > SILENT_CLIENT_S
             data = self.transport.recv(max(remaining, 0.0) if must_wait else 0.0)
             if data is None:
                 self._end_session("PX4 closed the connection")
@@ -541,6 +572,12 @@ class Px4Link:
                 self._handle_bytes(data)
                 if not self._connected and not self.udp:
                     return False
+            if not self.udp and self.transport.newcomer and not data:
+                self.transport.newcomer = False
+                self.stats.replaced_connections += 1
+                self._end_session(f"silent for {time.monotonic() - self._last_rx_wall:.1f} s, "
+                                  "a new connection takes over")
+                return False
             if not must_wait or self._answered_time_us >= self._sent_time_us:
                 break
             if remaining <= 0.0:
@@ -568,7 +605,7 @@ class Px4Link:
                 break
             self.stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = \
                 self.stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) + 1
-            self._handle_actuators(time_usec, self._rx_controls, mode, flags)
+            self._handle_actuators(time_usec & 0xFFFF_FFFF_FFFF_FFFF, self._rx_controls, mode, flags)  # uint64
             pos = end
         return pos
 
@@ -603,19 +640,27 @@ class Px4Link:
                     self.stats.sessions += 1
                     self.log(f"PX4 answered on {self.endpoint.split(' ')[0]}")
             elif kind == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-                if int(m.param1) == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-                    p2 = m.param2
-                    self._state_interval_us = (DEFAULT_STATE_INTERVAL_US if p2 == 0 else
-                                               -1 if p2 < 0 or not math.isfinite(p2) else max(int(p2), 1))
-                    self._next_state_us = 0
+                if m.param1 == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                    interval = message_interval_us(m.param2, DEFAULT_STATE_INTERVAL_US)
+                    if interval is None:
+                        self._refuse("bad_interval", f"SET_MESSAGE_INTERVAL of HIL_STATE_QUATERNION to "
+                                                     f"{m.param2!r} us, keeping {self._state_interval_us} us")
+                    else:
+                        self._state_interval_us = interval
+                        self._next_state_us = 0
             else:
                 self.stats.other_messages += 1
             self.stats.messages_by_type[kind] = self.stats.messages_by_type.get(kind, 0) + 1
 
     def _handle_actuators(self, time_usec: int, controls, mode: int, flags: int) -> None:
         self.stats.actuator_messages += 1
+        if time_usec > self._sent_time_us:
+            self._refuse("future_time", f"HIL_ACTUATOR_CONTROLS at t = {time_usec} us, after the newest "
+                                        f"HIL_SENSOR we sent (t = {self._sent_time_us} us)")
+            return
         if time_usec < self._answered_time_us:
-            self.stats.stale_actuator_messages += 1
+            self._refuse("stale_time", f"HIL_ACTUATOR_CONTROLS at t = {time_usec} us, before the controls "
+                                       f"already used (t = {self._answered_time_us} us)")
             return
         before = self.actuators.non_finite
         self._controls = self.actuators.decode(controls, mode)

@@ -206,7 +206,16 @@ def run_command(args: argparse.Namespace) -> int:
     _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s; "
          f"CPU per step: link {stats.link_s * per_step_us:.1f} us (receive, decode, sensors, encode, send), "
          f"plant {stats.plant_s * per_step_us:.1f} us")
+    _log(refusal_line(link, monitoring.monitor))
     return 0
+
+
+def refusal_line(link, monitor) -> str:
+    """What the links refused, by reason (mavlink_bridge.link): part of the stop report, never silent."""
+    from mavlink_bridge.link import format_refusals
+
+    return (f"refused: autopilot link {format_refusals(link.refusals())}; monitoring "
+            f"{format_refusals(monitor.stats.refused)}, malformed datagrams {monitor.stats.malformed}")
 
 
 def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: int = 0, log=print,

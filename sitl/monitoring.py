@@ -12,6 +12,9 @@ applied, due scenario events are applied, the wind for the next step is computed
 from __future__ import annotations
 
 import argparse
+import ipaddress
+import os
+import socket
 
 from .battery import S_ENERGY
 from .scenario import ScenarioPlayer, load_scenario
@@ -20,6 +23,7 @@ from .truth_log import TruthLog, make_log_dir
 from .wind import Wind
 
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
+KEY_ENV = "SITL_MONITOR_KEY"
 
 
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,7 +31,15 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("monitoring, sim parameters and logs")
     g.add_argument("--monitor-port", type=int, default=None,
                    help="UDP port of the monitoring MAVLink system (default 15600 + instance; 0: any free port)")
-    g.add_argument("--monitor-host", default="127.0.0.1", help="address it binds (default 127.0.0.1)")
+    g.add_argument("--monitor-host", default="127.0.0.1",
+                   help="address it binds (default 127.0.0.1; another one needs a signing key or --monitor-insecure)")
+    g.add_argument("--monitor-key-file", default=None, metavar="PATH",
+                   help=f"sign the monitoring link (MAVLink 2 signing) with the SHA-256 of the passphrase on the first "
+                        f"line of PATH (as MAVProxy's `signing setup`; or the passphrase in ${KEY_ENV}): unsigned "
+                        f"PARAM_SET and commands are then refused (docs/monitoring.md)")
+    g.add_argument("--monitor-insecure", action="store_true",
+                   help="allow a non-loopback --monitor-host without a signing key: anyone who reaches it can set "
+                        "wind and fail motors")
     g.add_argument("--sysid", type=int, default=None, help="its MAVLink system id (default 200 + instance)")
     g.add_argument("--monitor-out", action="append", default=[], metavar="HOST:PORT",
                    help="also stream to this address, e.g. 127.0.0.1:14550 for QGroundControl (repeatable)")
@@ -42,6 +54,45 @@ def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log-rate", type=float, default=50.0, help="truth.csv rows per second of sim time (0: every step)")
 
 
+def monitor_key(key_file: str | None, env=None) -> bytes | None:
+    """The monitoring link's signing key: from --monitor-key-file (its first line), else $SITL_MONITOR_KEY,
+    else None (unsigned). ValueError naming the file when it cannot be read or holds no passphrase."""
+    from mavlink_bridge.monitor import signing_key
+
+    env = os.environ if env is None else env
+    if key_file is None:
+        phrase = env.get(KEY_ENV, "")
+        return signing_key(phrase) if phrase else None
+    try:
+        with open(key_file, "rb") as f:
+            raw = f.read(4096)
+        phrase = raw.decode("utf-8").splitlines()[0].strip() if raw.strip() else ""
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"--monitor-key-file {key_file}: {getattr(e, 'strerror', None) or e}") from None
+    if not phrase:
+        raise ValueError(f"--monitor-key-file {key_file}: no passphrase on its first line")
+    return signing_key(phrase)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and names that resolve only there (localhost)."""
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        try:
+            return all(ipaddress.ip_address(a[4][0]).is_loopback for a in socket.getaddrinfo(host, None))
+        except (OSError, UnicodeError):
+            return False
+
+
+def check_monitor_host(host: str, key: bytes | None, insecure: bool) -> None:
+    """Refuse to open the parameters (wind, motor failures) to a network without a signing key."""
+    if key is None and not insecure and not is_loopback(host):
+        raise ValueError(f"--monitor-host {host}: not a loopback address, and anyone who reaches it could set "
+                         f"parameters (fail a motor): give a signing key (--monitor-key-file PATH or ${KEY_ENV}), "
+                         "or --monitor-insecure to allow it unsigned")
+
+
 def _address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -54,9 +105,11 @@ class Monitoring:
 
     def __init__(self, plant, *, instance: int = 0, home=None, link=None, port: int | None = None,
                  host: str = "127.0.0.1", sysid: int | None = None, params=(), scenario=None,
-                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, rates=None, targets=(), log=print):
+                 log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, rates=None, targets=(), log=print,
+                 key: bytes | None = None, insecure: bool = False):
         from mavlink_bridge import monitor
 
+        check_monitor_host(host, key, insecure)
         self.plant = plant
         self.log = log
         self.wind = Wind()
@@ -76,7 +129,8 @@ class Monitoring:
             self.monitor = monitor.MonitorLink(
                 plant.airframe, home=home, params=self.table, port=port, host=host, sysid=sysid, rates=rates,
                 targets=targets, faults=plant.faults, energy_j=lambda: float(plant.battery_state[S_ENERGY]),
-                tlog=self.truth_log.write_frame if self.truth_log else None)
+                tlog=self.truth_log.write_frame if self.truth_log else None, key=key,
+                link_refusals=getattr(link, "refusals", None), log=log)
         except OSError:
             if self.truth_log:
                 self.truth_log.close()
@@ -136,4 +190,6 @@ def attach_monitoring(plant, args: argparse.Namespace, *, home=None, link=None, 
     return Monitoring(plant, instance=getattr(args, "instance", 0), home=home, link=link, port=args.monitor_port,
                       host=args.monitor_host, sysid=args.sysid, params=args.param, scenario=args.scenario,
                       log_dir=None if args.no_log else args.log_dir, log_rate_hz=args.log_rate,
-                      rates=parse_rates(args.monitor_rate), targets=[_address(a) for a in args.monitor_out], log=log)
+                      rates=parse_rates(args.monitor_rate), targets=[_address(a) for a in args.monitor_out], log=log,
+                      key=monitor_key(getattr(args, "monitor_key_file", None)),
+                      insecure=getattr(args, "monitor_insecure", False))

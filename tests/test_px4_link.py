@@ -159,26 +159,21 @@ def test_lockstep_streams_first_then_one_sensor_per_answer():
         times = [first.time_usec] + [m.time_usec for m in streamed]
         assert np.all(np.diff(times) == 4000)
         assert [m.fields_updated for m in streamed[:5]] == [0x3F, 0x3F, 0x3F, 0x3F, 0x1BFF]
-        # engage lockstep: answer the latest sensor, then exactly one new sensor per answer
+        # engage lockstep: answer the newest sensor seen (an answer from the future would be refused)
         px4.messages(0.05)
         latest = max([streamed[-1].time_usec] + [m.time_usec for m in px4.messages(0.0)
                                                   if m.get_type() == "HIL_SENSOR"])
+        px4.controls(latest, [0.0] * 4, armed=False)
+        # what was in flight when it engaged arrives; the link then waits for the answer to the newest
+        t = max([latest] + [m.time_usec for m in px4.messages(0.2) + px4.messages(0.1) if m.get_type() == "HIL_SENSOR"])
         px4.queue.clear()
-        for _ in range(3):                                # drain what was in flight
-            px4.messages(0.05)
-        px4.queue.clear()
-        px4.controls(latest + 100 * 4000, [0.0] * 4, armed=False)
-        px4.messages(0.1)
-        px4.queue.clear()
-        t = None
-        for _ in range(5):
+        for _ in range(5):                                # exactly one new sensor per answer
+            px4.controls(t, [0.0] * 4, armed=False)
             m = px4.next("HIL_SENSOR", 2.0)
-            t = m.time_usec if t is None else t
-            assert m.time_usec == t
+            assert m.time_usec == t + 4000
             extra = [x for x in px4.messages(0.1) if x.get_type() == "HIL_SENSOR"]
             assert extra == []                            # nothing more until we answer
-            px4.controls(t, [0.0] * 4, armed=False)
-            t += 4000
+            t = m.time_usec
         assert link.stats.lockstep_timeouts == 0
         px4.close()
 

@@ -140,6 +140,7 @@ def test_actuator_stream_split_anywhere_and_mixed_with_other_messages_is_decoded
                 4000 * (k + 1), [0.01 * k] * 4 + [0.0] * 12, 129, 1).pack(px4)
         stream += mavlink.MAVLink_command_long_message(0, 0, 511, 0, 115, 5000, 0, 0, 0, 0, 0).pack(px4)
         stream += mavlink.MAVLink_hil_actuator_controls_message(999999, [0.5] * 16, 129, 1).pack(px4)
+        link._sent_time_us = 10 ** 7                  # the HIL_SENSORs these controls answer were sent
         rng = np.random.default_rng(3)
         cuts = np.sort(rng.choice(len(stream), 60, replace=False))
         for chunk in np.split(np.frombuffer(stream, np.uint8), cuts):
