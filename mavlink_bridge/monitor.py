@@ -31,7 +31,8 @@ plot it.
 
 Commands (COMMAND_LONG or COMMAND_INT, each answered with COMMAND_ACK): SET_MESSAGE_INTERVAL
 (param2 -1 stops, 0 restores the default, 1 us .. 60 s the interval; anything else, e.g. 0.4 or -0.5,
-is DENIED and the stream keeps its interval: link.message_interval_us), GET_MESSAGE_INTERVAL (answered
+is DENIED, counted as ``stats.refused["bad_interval"]``, and the stream keeps its interval:
+link.message_interval_us), GET_MESSAGE_INTERVAL (answered
 with MESSAGE_INTERVAL), REQUEST_MESSAGE (sent at the next step); anything else UNSUPPORTED.
 Parameters (sitl/sim_params.py): PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by index or name) and
 PARAM_SET, each answered with PARAM_VALUE (type REAL32 for every parameter). A PARAM_SET that is
@@ -193,7 +194,7 @@ class MonitorStats:
     sent: int = 0
     param_sets: int = 0
     param_refused: int = 0
-    refused: dict = field(default_factory=dict)      # state-changing messages refused, by signing reason
+    refused: dict = field(default_factory=dict)      # commands refused, by reason (signing, bad_interval)
 
 
 @dataclass
@@ -552,6 +553,7 @@ class MonitorLink:
         s = self.streams[name]
         interval_us = message_interval_us(param2, s.default_us)
         if interval_us is None:
+            self.stats.refused["bad_interval"] = self.stats.refused.get("bad_interval", 0) + 1
             return mavlink.MAV_RESULT_DENIED
         s.interval_us = interval_us
         s.next_us = 0
