@@ -31,7 +31,8 @@ Contract: autopilot-protocols.md §1 and px4-sitl-notes.md §2-3 (PX4 v1.16). In
   controls already adopted (``stale_time``). So one bad frame (t + 10 s, 2^62) can neither step the
   plant nor make the later, correct frames look stale. A SET_MESSAGE_INTERVAL that the command does
   not define (0.4 us, -0.5 us, NaN; ``link.message_interval_us``) is refused (``bad_interval``) and the
-  stream keeps its interval; malformed frames are ``malformed_frame``.
+  stream keeps its interval; malformed frames are ``malformed_frame``; in UDP mode datagrams from
+  another address than PX4's port are ``foreign_sender`` (a stray HEARTBEAT must not reset the plant).
 - Sessions: a new TCP connection (or in UDP mode a second HEARTBEAT, i.e. a restarted PX4) starts a
   session; a new TCP connection takes over from the current one once that has sent nothing for
   SILENT_CLIENT_S (a restarted PX4 reconnects while its old socket is silent; a client that connects
@@ -336,8 +337,10 @@ class _Udp:
         self.sock.bind((host, 0))
         self.sock.setblocking(False)
         self.peer = (host, port)
+        self._peer_address = (socket.gethostbyname(host), port)
         self.conn = self.sock
         self.blocked_s = 0.0
+        self.foreign = 0                 # datagrams from another address than PX4's port: dropped
 
     def describe(self) -> str:
         return (f"udp://{self.peer[0]}:{self.peer[1]} (we send first; PX4: simulator_mavlink start -u "
@@ -360,7 +363,7 @@ class _Udp:
         chunks = []
         while True:
             try:
-                data, _ = self.sock.recvfrom(65536)
+                data, source = self.sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:
@@ -369,6 +372,9 @@ class _Udp:
                 if self.sock.fileno() < 0:
                     break   # closed (shutdown from another thread)
                 raise
+            if source != self._peer_address:
+                self.foreign += 1       # not PX4 (it sends from the port it bound): no say in the session
+                continue
             chunks.append(data)
         return b"".join(chunks)
 
@@ -516,6 +522,8 @@ class Px4Link:
         out = dict(self.stats.refused)
         if self.stats.malformed_frames:
             out["malformed_frame"] = self.stats.malformed_frames
+        if getattr(self.transport, "foreign", 0):
+            out["foreign_sender"] = self.transport.foreign
         return out
 
     def _refuse(self, reason: str, message: str) -> None:

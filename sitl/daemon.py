@@ -198,6 +198,7 @@ def run_command(args: argparse.Namespace) -> int:
             return 0
         _log(f"stopped: {type(e).__name__}: {e}")
         link.close()
+        _log(refusal_line(link, monitoring.monitor))
         return 1
     finally:
         link.close()

@@ -191,3 +191,22 @@ def test_sitl_run_reports_refusals_on_the_stop_line_and_the_monitoring_link():
     assert proc.returncode == 0, text
     assert "refused HIL_ACTUATOR_CONTROLS at t = " in text                     # logged when it happened
     assert "refused: autopilot link 1 (future_time 1); monitoring 0, malformed datagrams 0" in text
+
+
+def test_udp_mode_drops_datagrams_that_do_not_come_from_px4s_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as px4:
+        px4.bind(("127.0.0.1", 0))
+        px4.settimeout(10.0)
+        with daemon("quad_x", udp=True, port=px4.getsockname()[1], lockstep_timeout_s=2.0) as (link, truths):
+            _, ours = px4.recvfrom(65536)                       # the link sends first, from its own port
+            mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+            heartbeat = mavlink.MAVLink_heartbeat_message(0, 12, 0, 0, 0, 3).pack(mav)
+            px4.sendto(heartbeat, ours)                          # PX4 answers: one session
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stray:
+                for _ in range(2):                               # two more HEARTBEATs would mean "PX4 restarted"
+                    stray.sendto(heartbeat, ours)
+            deadline = time.monotonic() + 10.0
+            while link.refusals().get("foreign_sender", 0) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert link.refusals() == {"foreign_sender": 2}
+            assert link.stats.sessions == 1 and link.stats.heartbeats == 1
