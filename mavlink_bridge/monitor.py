@@ -316,8 +316,8 @@ class MonitorLink:
             0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
             _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
             _scaled_int(tr.battery_soc, 100, 0, 100, -1), 0, min(self.stats.malformed, UINT16_MAX),
-            min(sum(self._report_link_refusals().values()), UINT16_MAX), min(sum(self.stats.refused.values()), UINT16_MAX),
-            0, 0)
+            min(sum(self._report_link_refusals().values()), UINT16_MAX),
+            min(sum(self.stats.refused.values()), UINT16_MAX), 0, 0)
 
     def _report_link_refusals(self) -> dict:
         """The autopilot link's refusals; a STATUSTEXT when they started or grew (rate-limited)."""

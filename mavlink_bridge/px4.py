@@ -34,10 +34,10 @@ Contract: autopilot-protocols.md §1 and px4-sitl-notes.md §2-3 (PX4 v1.16). In
   stream keeps its interval; malformed frames are ``malformed_frame``; in UDP mode datagrams from
   another address than PX4's port are ``foreign_sender`` (a stray HEARTBEAT must not reset the plant).
 - Sessions: a new TCP connection (or in UDP mode a second HEARTBEAT, i.e. a restarted PX4) starts a
-  session; a new TCP connection takes over from the current one once that has sent nothing for
-  SILENT_CLIENT_S (a restarted PX4 reconnects while its old socket is silent; a client that connects
-  and sends nothing never holds the only slot): the step after it has ``reset=True`` so the daemon puts the plant back on the ground
-  (EKF2 does not survive jumps, §5.13). TCP EOF or reset, or in UDP mode 1 s without any message
+  session: the step after it has ``reset=True`` so the daemon puts the plant back on the ground
+  (EKF2 does not survive jumps, §5.13). A new TCP connection takes over from the current one once
+  that has sent nothing for SILENT_CLIENT_S (a restarted PX4 reconnects while its old socket is
+  silent; a client that connects and sends nothing never holds the only slot). TCP EOF or reset, or in UDP mode 1 s without any message
   once lockstep was engaged, ends it; in TCP mode ``next_step`` then blocks until the next PX4.
 """
 from __future__ import annotations
