@@ -1,6 +1,6 @@
 """20 autopilot restarts in a row against a real ``sitl run`` subprocess (issue 13): a PX4 that
 reconnects (the fake PX4, cut off in the air as soon as it reached its waypoint) and an ArduPilot whose
-frame_count starts again from 0 (the fake ArduCopter, from a new source port). Each one must find the
+frame_count starts again from 0 (the fake ArduCopter, from a new source port, also cut off in the air). Each one must find the
 plant back on the ground, at sim time 0, and fly again."""
 from __future__ import annotations
 
@@ -93,17 +93,17 @@ def test_ardupilot_restarts_twenty_times_and_each_one_flies_again():
         for k in range(RESTARTS):
             if k:
                 ap.restart()                           # new source port, frame_count 0
-            record = ap.fly(altitude_m=0.5, hold_s=0.1, climb_m_s=1.0, descent_m_s=1.0, arm_at_s=0.05,
-                            timeout_s=30.0)
+            with pytest.raises(TimeoutError):              # cut off in the air after 2.5 s of sim time
+                ap.fly(altitude_m=0.5, hold_s=5.0, climb_m_s=1.0, arm_at_s=0.05, timeout_s=2.5)
+            record = ap.record
             z = [p[2] for p in record.position]
             assert record.time_s[0] == pytest.approx(1 / 400, abs=1e-6), f"restart {k}: sim time did not restart"
             assert z[0] - min(z) > 0.25, f"restart {k}: did not climb ({z[0] - min(z):.2f} m)"
             starts.append(z[0])
-            record.time_s.clear(), record.position.clear(), record.pwm.clear()
         wall = time.monotonic() - t0
     finally:
         ap.close()
         text = daemon.stop()
     assert max(starts) - min(starts) < 0.02, starts          # on the ground again each time
     assert "refused: autopilot link 0;" in text
-    print(f"{RESTARTS} ArduPilot restarts, each flown to 0.5 m, in {wall:.1f} s")
+    print(f"{RESTARTS} ArduPilot restarts, each climbing from the ground, in {wall:.1f} s")
