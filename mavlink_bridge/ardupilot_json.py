@@ -32,8 +32,10 @@ import numpy as np
 
 from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
+from sitl.rigid_body import B_GRAVITY
 from sitl.types import ActuatorCommands, Truth
 
+from . import ardupilot_wire
 from .link import StepRequest
 
 _logger = logging.getLogger(__name__)
@@ -42,7 +44,7 @@ BASE_PORT = 9002                 # SIM_OUT_PORT; -I N adds 10 N (SITL_cmdline.cp
 MAGIC_16, MAGIC_32 = 18458, 29569
 PACKET_FORMATS = {MAGIC_16: struct.Struct("<HHI16H"), MAGIC_32: struct.Struct("<HHI32H")}
 PACKET_SIZES = {fmt.size: magic for magic, fmt in PACKET_FORMATS.items()}     # 40 -> 18458, 72 -> 29569
-RPM_CHANNELS = 4                 # rpm.rpm_1..rpm_4, ESC (= SERVOn) order, where ArduPilot accepts it
+RPM_CHANNELS = ardupilot_wire.RPM_CHANNELS   # rpm.rpm_1..rpm_4, ESC (= SERVOn) order, where ArduPilot accepts it
 RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
 WARN_INTERVAL_S = 5.0
 POLL_S = 0.2                     # how often a blocked next_step looks at close()
@@ -129,7 +131,8 @@ fidelity has no battery: voltage NaN) are read by 4.5/4.6-era
 
 
 class OutputDecoder:
-    """PWM of ArduPilot's outputs -> ActuatorCommands for the plant (notes section 4).
+    """PWM of ArduPilot's outputs -> ActuatorCommands for the plant (notes section 4), compiled
+    (``ardupilot_wire.decode_servo_packet``) into arrays of its own.
 
     Motors: throttle = (pwm - MOT_PWM_MIN) / (MOT_PWM_MAX - MOT_PWM_MIN), clipped to [0, 1]; a PWM of
     0 means the output is disabled: throttle 0. Tail servo (tricopter): ArduPilot's pivot angle is
@@ -139,38 +142,52 @@ class OutputDecoder:
     """
 
     def __init__(self, outputs: ArduPilotOutputs):
-        self.outputs = outputs
-        o = outputs
-        self._motor_index = np.array(o.motor_channels, int) - 1
-        self._servo_index = np.array(o.servo_channels, int) - 1
-        self._servo_angle = np.zeros(len(o.servo_channels))
+        self.outputs = o = outputs
+        self._motor_slot = np.array(o.motor_channels, np.int64) - 1
+        self._servo_slot = np.array(o.servo_channels, np.int64) - 1
+        self._servo_lo = np.array(o.servo_pwm_min_us, float)
+        self._servo_trim = np.array(o.servo_pwm_trim_us, float)
+        self._servo_hi = np.array(o.servo_pwm_max_us, float)
+        self._servo_gain = np.array([sign * (-1.0 if rev else 1.0) * o.yaw_servo_angle_rad
+                                     for sign, rev in zip(o.servo_sign, o.servo_reversed)], float)
+        self.header = np.zeros(4, np.int64)          # ardupilot_wire.H_*: magic, rate, frame_count, channels
+        self.throttle = np.zeros(len(o.motor_channels))
+        self.servo_angle = np.zeros(len(o.servo_channels))
         self.highest_channel = max((*o.motor_channels, *o.servo_channels))
 
     def reset(self) -> None:
-        self._servo_angle[:] = 0.0
+        self.servo_angle[:] = 0.0
 
-    def pivot_angle_rad(self, j: int, pwm: int) -> float:
-        """ArduPilot's pivot angle commanded by PWM on servo j (positive = nose-right yaw wanted)."""
-        o = self.outputs
-        lo, trim, hi = o.servo_pwm_min_us[j], o.servo_pwm_trim_us[j], o.servo_pwm_max_us[j]
-        pwm = min(max(pwm, lo), hi)
-        frac = (pwm - trim) / (hi - trim) if pwm >= trim else (pwm - trim) / (trim - lo)
-        if o.servo_reversed[j]:
-            frac = -frac
-        return frac * o.yaw_servo_angle_rad
+    def decode_packet(self, buf: np.ndarray, n: int) -> int:
+        """Decode the datagram buf[:n] into self.header, self.throttle and self.servo_angle; returns
+        ardupilot_wire.OK or a BAD_* code (nothing written then)."""
+        return ardupilot_wire.decode_servo_packet(
+            buf, n, self.header, self._motor_slot, float(self.outputs.motor_pwm_min_us),
+            float(self.outputs.motor_pwm_max_us), self._servo_slot, self._servo_lo, self._servo_trim, self._servo_hi,
+            self._servo_gain, self.throttle, self.servo_angle)
 
     def decode(self, pwm_us: tuple[int, ...]) -> ActuatorCommands:
-        o = self.outputs
+        """The commands of one set of 16 or 32 PWM values, in arrays of their own."""
         if len(pwm_us) < self.highest_channel:
             raise ValueError(f"packet has {len(pwm_us)} channels, the airframe uses SERVO{self.highest_channel}")
-        pwm = np.asarray(pwm_us, float)
-        motor_pwm = pwm[self._motor_index]
-        throttle = (motor_pwm - o.motor_pwm_min_us) / (o.motor_pwm_max_us - o.motor_pwm_min_us)
-        throttle = np.where(motor_pwm == 0, 0.0, np.clip(throttle, 0.0, 1.0))
-        for j, ch in enumerate(self._servo_index):
-            if pwm_us[ch] != 0:
-                self._servo_angle[j] = o.servo_sign[j] * self.pivot_angle_rad(j, pwm_us[ch])
-        return ActuatorCommands(throttle, self._servo_angle.copy())
+        packet = np.frombuffer(encode_servo_packet(1, 0, pwm_us), np.uint8)
+        status = self.decode_packet(packet, packet.size)
+        if status != ardupilot_wire.OK:
+            raise ValueError(f"cannot decode {len(pwm_us)} PWM values: {_REASONS[status]}")
+        return ActuatorCommands(self.throttle.copy(), self.servo_angle.copy())
+
+
+_REASONS = {ardupilot_wire.BAD_SIZE: "size", ardupilot_wire.BAD_MAGIC: "magic",
+            ardupilot_wire.BAD_RATE: "frame_rate", ardupilot_wire.BAD_CHANNELS: "channels"}
+_RECORD_FIELDS = (("gyro", ardupilot_wire.R_GYRO), ("accel_body", ardupilot_wire.R_ACCEL),
+                  ("position", ardupilot_wire.R_POS), ("quaternion", ardupilot_wire.R_QUAT),
+                  ("velocity", ardupilot_wire.R_VEL), ("velocity_wind", ardupilot_wire.R_WIND),
+                  ("battery", ardupilot_wire.R_VOLT), ("rpm", ardupilot_wire.R_RPM))
+
+
+def _field_at(index: int) -> str:
+    """The reply field that holds record index ``index`` (for the error message)."""
+    return [name for name, start in _RECORD_FIELDS if start <= index][-1]
 
 
 @dataclass
@@ -215,6 +232,12 @@ class ArduPilotJsonLink:
     (resent frames are answered inside it without stepping); ``publish`` sends the reply to the
     sender of that frame. ``idle_timeout_s``: return None (shut down) after that long without a
     packet (None = wait for ever, ArduPilot may start later).
+
+    Per step, Python only receives into a buffer and sends: the packet is decoded and the reply
+    written by compiled code (``ardupilot_wire``), compiled here before the port opens.
+    ``publish_plant`` writes the reply straight from the plant's arrays (the daemon's path, no Truth
+    object); ``publish`` from a Truth. The StepRequest, and the arrays of its commands, are reused:
+    they hold until the next call of ``next_step``.
     """
 
     paces_itself = True
@@ -228,6 +251,15 @@ class ArduPilotJsonLink:
         self.stats = LinkStats()
         self._say = log or _logger.info
         self._warn = _RateLimitedWarning(log or _logger.warning)
+        self._rx = bytearray(4096)
+        self._rx_array = np.frombuffer(self._rx, np.uint8)
+        self._out = np.zeros(ardupilot_wire.REPLY_BUFFER, np.uint8)
+        self._out_view = memoryview(self._out)
+        self._record = np.zeros(ardupilot_wire.RECORD_SIZE)
+        slot = {ch: ch - 1 for ch in self.decoder.outputs.motor_channels if ch <= RPM_CHANNELS}
+        self._rpm_slot = np.array([slot.get(ch, -1) for ch in self.decoder.outputs.motor_channels], np.int64)
+        self._request = StepRequest(ActuatorCommands(self.decoder.throttle, self.decoder.servo_angle), 0)
+        self._warm_up_codec()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -240,28 +272,77 @@ class ArduPilotJsonLink:
         self._closed = False
         self._peer: tuple | None = None          # sender of the frame being answered
         self._last_frame: int | None = None      # frame_count of the last frame stepped
-        self._last_reply: bytes | None = None    # reply to that frame, for resends
+        self._reply_len = 0                      # the reply to that frame is self._out[:_reply_len]
         self._rate_hz: int | None = None
         self._steps_at_rate = 0                  # steps since the last rate change / reset, for exact dt
         self._reply_pending = False
 
+    def _warm_up_codec(self) -> None:
+        """Compile (or load from numba's cache) the decoder and both reply writers before the port
+        opens: no exchange with ArduPilot may wait for a compile."""
+        packet = np.frombuffer(encode_servo_packet(1200, 0, [0] * 16), np.uint8)
+        self.decoder.decode_packet(packet, packet.size)
+        self.decoder.reset()
+        ardupilot_wire.write_reply(self._out, 0, self._record, True, True)
+        x = np.zeros(13)
+        x[6] = 1.0
+        rotors = self._rpm_slot.size
+        ardupilot_wire.write_reply_from_plant(self._out, self._record, 0, x, np.zeros(3), 9.8, np.zeros(2 * rotors + 4),
+                                              rotors, np.zeros(rotors), np.zeros(3), self._rpm_slot, RAD_S_TO_RPM, True)
+
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:
-        """Reply to the frame just stepped. The state at t = 0 (before any packet) has no receiver
-        and is dropped: ArduPilot always speaks first."""
+        """Reply to the frame just stepped, from a Truth. The state at t = 0 (before any packet) has
+        no receiver and is dropped: ArduPilot always speaks first."""
         if not self._reply_pending:
             return
-        rpm = self._rpm_by_channel(truth) if self.send_rpm else None
-        self._last_reply = encode_reply(truth, rpm)
+        rec = self._record
+        w = ardupilot_wire
+        rec[w.R_GYRO:w.R_GYRO + 3] = truth.angular_velocity_frd_rad_s
+        rec[w.R_ACCEL:w.R_ACCEL + 3] = truth.specific_force_frd_m_s2
+        rec[w.R_POS:w.R_POS + 3] = truth.position_ned_m
+        rec[w.R_QUAT:w.R_QUAT + 4] = truth.quaternion_wxyz
+        rec[w.R_VEL:w.R_VEL + 3] = truth.velocity_ned_m_s
+        rec[w.R_WIND:w.R_WIND + 3] = truth.wind_ned_m_s
+        rec[w.R_VOLT], rec[w.R_CURR] = truth.battery_voltage_v, truth.battery_current_a
+        rec[w.R_RPM:w.R_RPM + RPM_CHANNELS] = 0.0
+        for speed, slot in zip(truth.rotor_speed_rad_s, self._rpm_slot):
+            if slot >= 0:
+                rec[w.R_RPM + slot] = speed * RAD_S_TO_RPM
+        self._send_reply(w.write_reply(self._out, truth.time_us, rec, not math.isnan(truth.battery_voltage_v),
+                                       self.send_rpm))
+
+    def publish_plant(self, plant) -> None:
+        """Reply to the frame just stepped, straight from the plant's arrays (what Plant.truth()
+        would give, without building it; the daemon loop's path)."""
+        if not self._reply_pending:
+            return
+        self._send_reply(ardupilot_wire.write_reply_from_plant(
+            self._out, self._record, plant.time_us, plant.x, plant._accel, plant.params.body[B_GRAVITY],
+            plant._prop_out, plant.n_rotors, plant.drive_state[:, 0], plant.wind_ned, self._rpm_slot, RAD_S_TO_RPM,
+            self.send_rpm))
+
+    def _send_reply(self, length: int) -> None:
+        if length < 0:
+            # ArduPilot's sscanf would accept nan/inf and then break its EKF (notes section 3)
+            name = _field_at(-length - 1)
+            raise ValueError(f"refusing to send non-finite (or absurdly large) {name} "
+                             f"{self._record[-length - 1]!r} to ArduPilot")
+        self._reply_len = length
         self._reply_pending = False
-        self._send(self._last_reply)
+        self._send()
+
+    @property
+    def last_reply(self) -> bytes:
+        """The last JSON reply sent (what a resend repeats)."""
+        return self._out[:self._reply_len].tobytes()
 
     def next_step(self) -> StepRequest | None:
         last_rx = time.monotonic()
         while not self._closed:
             try:
                 ready, _, _ = select.select([self._sock], [], [], POLL_S)
-                data, addr = self._sock.recvfrom(4096) if ready else (None, None)
+                n, addr = self._sock.recvfrom_into(self._rx) if ready else (-1, None)
             except ConnectionRefusedError:  # ICMP port unreachable after a reply to a vanished ArduPilot
                 self._warn("unreachable", "the last ArduPilot to send a servo packet is gone (port unreachable)")
                 continue
@@ -269,13 +350,13 @@ class ArduPilotJsonLink:
                 if self._closed:            # closed from another thread (signal handler, test)
                     return None
                 raise
-            if data is None:
+            if n < 0:
                 if self.idle_timeout_s is not None and time.monotonic() - last_rx > self.idle_timeout_s:
                     self._say(f"no servo packet for {self.idle_timeout_s:g} s: shutting down the ArduPilot link")
                     return None
                 continue
             last_rx = time.monotonic()
-            request = self._handle(data, addr)
+            request = self._handle(n, addr)
             if request is not None:
                 return request
         return None
@@ -286,48 +367,64 @@ class ArduPilotJsonLink:
             self._sock.close()
 
     # -- protocol ------------------------------------------------------------------------------
-    def _handle(self, data: bytes, addr) -> StepRequest | None:
-        """One datagram -> a StepRequest, or None when it was dropped or answered by a resend."""
-        try:
-            pkt = decode_servo_packet(data)
-            commands = self.decoder.decode(pkt.pwm_us)
-        except (MalformedPacket, ValueError) as e:
-            reason = e.reason if isinstance(e, MalformedPacket) else "channels"
-            self.stats.malformed[reason] = self.stats.malformed.get(reason, 0) + 1
-            self._warn(reason, f"dropped a bad servo packet from {addr[0]}:{addr[1]}: {e}")
+    def _handle(self, n: int, addr) -> StepRequest | None:
+        """The datagram self._rx[:n] -> a StepRequest, or None when it was dropped or answered by a resend."""
+        decoder = self.decoder
+        status = decoder.decode_packet(self._rx_array, n)
+        if status != ardupilot_wire.OK:
+            self._malformed(status, n, addr)
             return None
+        _, rate, frame_count, channels = decoder.header.tolist()
         self.stats.packets += 1
-        self.stats.channels = len(pkt.pwm_us)
+        self.stats.channels = channels
         reset = False
         if self._last_frame is not None:
-            if pkt.frame_count == self._last_frame:
+            if frame_count == self._last_frame:
                 # our reply was lost or rejected: answer again, same state (protocols 2.4)
                 self.stats.resends += 1
                 self._peer = addr
-                if self._last_reply is not None:
-                    self._send(self._last_reply)
+                if self._reply_len:
+                    self._send()
                 return None
-            if pkt.frame_count < self._last_frame:
+            if frame_count < self._last_frame:
                 reset = True
                 self.stats.resets += 1
                 # rate-limited: two ArduPilots sharing one port would otherwise log on every packet
-                self._warn("restart", f"ArduPilot restarted (frame_count {pkt.frame_count} after {self._last_frame}, "
+                self._warn("restart", f"ArduPilot restarted (frame_count {frame_count} after {self._last_frame}, "
                                       f"from {addr[0]}:{addr[1]}): resetting the plant to rest on the ground")
-                self.decoder.reset()
-                commands = self.decoder.decode(pkt.pwm_us)
+                decoder.reset()
+                decoder.decode_packet(self._rx_array, n)
                 self._steps_at_rate = 0
-            elif pkt.frame_count > self._last_frame + 1:
-                self.stats.skipped_frames += pkt.frame_count - self._last_frame - 1
-        if pkt.frame_rate_hz != self._rate_hz:
+            elif frame_count > self._last_frame + 1:
+                self.stats.skipped_frames += frame_count - self._last_frame - 1
+        if rate != self._rate_hz:
             if self._rate_hz is not None:
-                self._say(f"ArduPilot frame rate {self._rate_hz} Hz -> {pkt.frame_rate_hz} Hz")
-            self._rate_hz = pkt.frame_rate_hz
+                self._say(f"ArduPilot frame rate {self._rate_hz} Hz -> {rate} Hz")
+            self._rate_hz = rate
             self._steps_at_rate = 0
-        self._last_frame = pkt.frame_count
+        self._last_frame = frame_count
         self._peer = addr
         self._reply_pending = True
         self.stats.steps += 1
-        return StepRequest(commands, self._next_dt_us(), reset=reset)
+        request = self._request
+        request.dt_us = self._next_dt_us()
+        request.reset = reset
+        return request
+
+    def _malformed(self, status: int, n: int, addr) -> None:
+        """Count and warn about a datagram that is not a servo packet for this airframe."""
+        reason = _REASONS[status]
+        if reason == "channels":
+            detail = f"packet has {self.decoder.header[ardupilot_wire.H_CHANNELS]} channels, the airframe uses " \
+                     f"SERVO{self.decoder.highest_channel}"
+        else:
+            try:
+                decode_servo_packet(bytes(self._rx[:n]))
+                detail = reason
+            except MalformedPacket as e:
+                detail = str(e)
+        self.stats.malformed[reason] = self.stats.malformed.get(reason, 0) + 1
+        self._warn(reason, f"dropped a bad servo packet from {addr[0]}:{addr[1]}: {detail}")
 
     def _next_dt_us(self) -> int:
         """1/frame_rate in whole microseconds whose running sum stays exact (1200 Hz: 833, 833, 834...)."""
@@ -335,18 +432,11 @@ class ArduPilotJsonLink:
         self._steps_at_rate += 1
         return (n + 1) * 1_000_000 // r - n * 1_000_000 // r
 
-    def _rpm_by_channel(self, truth: Truth) -> list[float]:
-        rpm = [0.0] * RPM_CHANNELS
-        for speed, ch in zip(truth.rotor_speed_rad_s, self.decoder.outputs.motor_channels):
-            if ch <= RPM_CHANNELS:
-                rpm[ch - 1] = float(speed) * RAD_S_TO_RPM
-        return rpm
-
-    def _send(self, payload: bytes) -> None:
+    def _send(self) -> None:
         if self._peer is None or self._closed:
             return
         try:
-            self._sock.sendto(payload, self._peer)
+            self._sock.sendto(self._out_view[:self._reply_len], self._peer)
         except OSError as e:      # e.g. ICMP port unreachable from a vanished ArduPilot
             self._warn("send", f"could not send the JSON reply to {self._peer[0]}:{self._peer[1]}: {e}")
 

@@ -3,6 +3,7 @@
     plant.reset(); link.publish(plant.truth())
     loop: req = link.next_step(); None -> stop; req.reset -> plant.reset()
           plant.step(req.commands, req.dt_us); link.publish(plant.truth()); pace unless link.paces_itself
+    (``run_loop``: a link with ``publish_plant`` sends from the plant's arrays, no Truth per step)
 
 Pacing (PX4, autopilot-protocols.md §1.8 step 4: "the simulator does the wall-clock pacing; PX4 only
 follows sim time"): at real time, at a speed factor (``--speed X``, else ``PX4_SIM_SPEED_FACTOR``,
@@ -87,7 +88,13 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
              stats: LoopStats | None = None, clock=time.perf_counter) -> LoopStats:
     """The daemon loop (module docstring). Returns when the link shuts down or after max_steps.
     ``stats`` (optional) is filled as the loop runs, so that ``on_step`` can read it. ``clock`` times
-    the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``)."""
+    the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``).
+
+    The per-step path builds no Python object it does not need: a link with ``publish_plant``
+    (ArduPilot) sends straight from the plant's arrays instead of a Truth, and an ``on_step`` with a
+    ``next_due_us`` attribute (sitl.monitoring.Monitoring: the sim time of its next stream, log row,
+    scenario event or parameter poll) is called, with a Truth, only from that time on and on the step
+    after a reset; any other ``on_step`` every step."""
     if not plant.warmed_up:
         raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
     stats = LoopStats() if stats is None else stats
@@ -95,28 +102,36 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     plant.reset()
     link.publish(plant.truth())
     paces_itself = bool(link.paces_itself)
+    publish_plant = getattr(link, "publish_plant", None)
+    gated = on_step is not None and hasattr(on_step, "next_due_us")
     while max_steps is None or stats.steps < max_steps:
         t0 = clock()
         req = link.next_step()
         t1 = clock()
         if req is None:
             break
-        if req.reset:
+        reset = req.reset
+        if reset:
             plant.reset()
             stats.resets += 1
         plant.step(req.commands, req.dt_us)
-        truth = plant.truth()
-        t2 = clock()
-        link.publish(truth)
+        if publish_plant is None:
+            truth = plant.truth()
+            t2 = clock()
+            link.publish(truth)
+        else:
+            truth = None
+            t2 = clock()
+            publish_plant(plant)
         t3 = clock()
         stats.link_s += (t1 - t0) + (t3 - t2)
         stats.plant_s += t2 - t1
         stats.steps += 1
-        stats.sim_us = truth.time_us
-        if on_step is not None:
-            on_step(truth)
+        sim_us = stats.sim_us = plant.time_us
+        if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us):
+            on_step(plant.truth() if truth is None else truth)
         if not paces_itself:
-            pacer.pace(truth.time_us, real_time=bool(getattr(link, "wants_real_time", False)))
+            pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
     stats.wall_s = time.perf_counter() - t_start
     return stats
 

@@ -5,9 +5,14 @@ link and truth log, behind one ``on_step`` callback for ``sitl.daemon.run_loop``
     run_loop(plant, link, pacer, on_step=monitoring)
     monitoring.close()
 
-Per step, after the plant has stepped (daemon thread): parameter changes received over MAVLink are
-applied, due scenario events are applied, the wind for the next step is computed and handed to
-``plant.set_wind``, the monitoring stream is sent and the truth log written.
+After the plant has stepped (daemon thread): parameter changes received over MAVLink are applied,
+due scenario events are applied, the wind for the next step is computed and handed to
+``plant.set_wind``, the monitoring stream is sent and the truth log written. Not every step:
+``next_due_us`` is the sim time of the next thing to do (a stream or truth-log row due at its rate, a
+scenario event, the poll for parameters set over MAVLink every PARAM_POLL_US), and the daemon loop
+calls in only from then on (and after a reset), so the streams and the log hold exactly what they
+held when this ran every step. Gusts or turbulence change the wind every step: then it runs every
+step; a steady wind changes only with a parameter.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ from .truth_log import TruthLog, make_log_dir
 from .wind import Wind
 
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
+PARAM_POLL_US = 20_000              # sim time within which a PARAM_SET over MAVLink takes effect
 
 
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
@@ -87,6 +93,7 @@ class Monitoring:
             self.table.set(name, value)
             self._event(0, name, value, "command line")
         self._last_us: int | None = None
+        self.next_due_us = 0                  # sitl.daemon.run_loop calls in from this sim time on
         truth = plant.truth()                 # the first step already flies in the configured wind
         plant.set_wind(self.wind.step(truth.time_us, 0.0, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
 
@@ -117,6 +124,22 @@ class Monitoring:
         self.monitor.publish(truth)
         if self.truth_log:
             self.truth_log.record(truth)
+        self.next_due_us = self._next_due_us(t)
+
+    def _next_due_us(self, t: int) -> int:
+        """The sim time of the next call with something to do (module docstring)."""
+        s = self.wind.settings
+        if s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:
+            return t
+        due = t + PARAM_POLL_US
+        for stream in self.monitor.streams.values():
+            if stream.interval_us > 0 and stream.next_us < due:
+                due = stream.next_us
+        if self.truth_log and not self.truth_log.closed:
+            due = min(due, self.truth_log.next_row_us)
+        if self.scenario is not None:
+            due = min(due, self.scenario.next_time_us)
+        return due
 
     @property
     def log_dir(self):

@@ -81,6 +81,11 @@ class ScenarioPlayer:
         self.table = table
         self._next = 0
 
+    @property
+    def next_time_us(self) -> float:
+        """The sim time of the next event (inf when none is left)."""
+        return self.events[self._next].time_us if self._next < len(self.events) else math.inf
+
     def due(self, time_us: int) -> list[Event]:
         fired = []
         while self._next < len(self.events) and self.events[self._next].time_us <= time_us:

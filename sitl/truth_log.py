@@ -100,6 +100,11 @@ class TruthLog:
     def event(self, time_us: int, name: str, value: float, source: str) -> None:
         self.info["events"].append({"time_s": time_us * 1e-6, "name": name, "value": value, "source": source})
 
+    @property
+    def next_row_us(self) -> int:
+        """The sim time of the next CSV row (``record`` writes none before it)."""
+        return self._next_us
+
     def record(self, truth: Truth) -> None:
         """A CSV row if one is due at this sim time (rows restart after a plant reset)."""
         t = truth.time_us
