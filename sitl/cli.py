@@ -100,6 +100,11 @@ def add_trim(sub) -> None:
 
 # --- sitl bench ---------------------------------------------------------------------------------
 def cmd_bench(args) -> int:
+    if args.px4_build or args.arducopter:
+        from .autopilot_bench import run
+        run(args.px4_build, args.arducopter, rates=args.sim_rate or [1200], window_s=args.window,
+            airframes=args.airframe or ("quad_x", "tricopter"))
+        return 0
     from .bench import bench_all
     paths = [resolve_airframe_path(a) for a in args.airframe] if args.airframe else None
     rows = bench_all(paths, seconds=args.seconds, lockstep_steps=0 if args.no_lockstep else args.lockstep_steps)
@@ -131,6 +136,12 @@ def add_bench(sub) -> None:
     p.add_argument("--lockstep-steps", type=int, default=3000, metavar="N",
                    help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
+    real = p.add_argument_group("real autopilots, their built-in physics against sitl run (docs/performance.md)")
+    real.add_argument("--px4-build", metavar="DIR", help="PX4 SITL build (build/px4_sitl_default)")
+    real.add_argument("--arducopter", metavar="BIN", help="ArduCopter SITL binary (build/sitl/bin/arducopter)")
+    real.add_argument("--sim-rate", type=int, action="append", metavar="HZ",
+                      help="ArduCopter SIM_RATE_HZ, both sides (repeatable; default 1200)")
+    real.add_argument("--window", type=float, default=10.0, help="wall seconds per speed measurement (default 10)")
     p.set_defaults(func=cmd_bench)
 
 

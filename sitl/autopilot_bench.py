@@ -1,0 +1,210 @@
+"""``sitl bench --px4-build DIR --arducopter BIN``: real autopilots, their own physics against ours.
+
+For each build given, in one run: the autopilot with its built-in physics, then with ``sitl run``
+for quad_x and the tricopter (its airframe's fidelity, the switching level for the tricopter),
+each idle on the ground and hovering (armed, taken off to HOVER_ALTITUDE_M with a pymavlink ground
+station, ``mavlink_bridge.autopilot_client``):
+
+- PX4: SIH (``PX4_SIMULATOR=sihsim``, airframe 10040, ``PX4_SIM_SPEED_FACTOR``) against
+  ``sitl run --fast`` in lockstep (PX4 gets the same speed factor: it only scales its timeouts).
+- ArduCopter: ``--model quad --speedup S`` against ``--model JSON --speedup S`` with ``sitl run``,
+  at every SIM_RATE_HZ asked for, the same rate on both sides.
+
+Speed = autopilot boot time advanced (``GLOBAL_POSITION_INT.time_boot_ms``, sim time on both stacks)
+over the wall time of a window of ``window_s``. The daemon's CPU per step is its own stop line
+(whole run: boot, idle and hover). A build that is not given is skipped with a message.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mavlink_bridge.autopilot_client import AutopilotClient
+from sitl.flight_test import ARDUPILOT_HOME, PROJECT, Px4Sitl, SimDaemon, _Managed
+
+INSTANCE = 3                       # away from the default ports of a user's own runs
+HOVER_ALTITUDE_M = 5.0
+PX4_SIH_AUTOSTART = "10040"        # sihsim_quadx
+AIRFRAMES = ("quad_x", "tricopter")
+STOP_LINE = re.compile(r"stopped after (\d+) steps, ([\d.]+) s of sim time in ([\d.]+) s; "
+                       r"CPU per step: link ([\d.]+) us .*plant ([\d.]+) us")
+
+
+@dataclass
+class Row:
+    autopilot: str
+    physics: str                   # "built-in" or "sitl run <airframe>"
+    rate_hz: int | None            # ArduCopter SIM_RATE_HZ
+    idle_speed: float
+    hover_speed: float
+    link_us: float | None = None   # the daemon's stop line
+    plant_us: float | None = None
+    note: str = ""
+
+
+def _speed(ap: AutopilotClient, window_s: float) -> float:
+    """Sim time over wall time across window_s (the autopilot's time_boot_ms)."""
+    ap.pump(0.5)
+    t0, b0 = time.monotonic(), ap.last["GLOBAL_POSITION_INT"].time_boot_ms
+    while time.monotonic() < t0 + window_s:
+        ap.pump(0.2)
+    return (ap.last["GLOBAL_POSITION_INT"].time_boot_ms - b0) * 1e-3 / (time.monotonic() - t0)
+
+
+def _measure(url: str, window_s: float, log) -> tuple[float, float]:
+    ap = AutopilotClient(url, timeout_s=120, log=lambda s: None)
+    try:
+        ap.wait_ready(timeout_s=300)
+        idle = _speed(ap, window_s)
+        log(f"    idle {idle:.1f}x; arming")
+        ap.arm(timeout_s=180)
+        ap.takeoff(HOVER_ALTITUDE_M, timeout_s=180)
+        hover = _speed(ap, window_s)
+        log(f"    hover {hover:.1f}x")
+        return idle, hover
+    finally:
+        ap.close()
+
+
+def _daemon_figures(daemon: SimDaemon) -> tuple[float | None, float | None]:
+    for line in reversed(daemon.output):
+        m = STOP_LINE.search(line)
+        if m:
+            return float(m.group(4)), float(m.group(5))
+    return None, None
+
+
+class _ArduCopter(_Managed):
+    """arducopter with a model (``quad`` or ``JSON:127.0.0.1``), copter.parm, extra parameter files
+    and SIM_RATE_HZ; GCS on UDP. Stopped with SIGKILL (it ignores SIGTERM while waiting for JSON)."""
+
+    log_name = "arducopter.log"
+
+    def __init__(self, binary: Path, model: str, speedup: float, rate_hz: int, param_files=()):
+        defaults = binary.resolve().parents[3] / "Tools" / "autotest" / "default_params" / "copter.parm"
+        if not defaults.exists():
+            raise FileNotFoundError(f"{defaults} (expected beside the arducopter build)")
+        self.workdir = Path(tempfile.mkdtemp(prefix="bench-arducopter-"))
+        rate_file = self.workdir / "rate.parm"
+        rate_file.write_text(f"SIM_RATE_HZ {rate_hz}\n")
+        self.gcs_port = 14550 + 10 * INSTANCE
+        self.argv = [binary, "--model", model, "--speedup", speedup, "-I", INSTANCE, "-w",
+                     "--home", ",".join(str(h) for h in ARDUPILOT_HOME),
+                     "--defaults", ",".join(str(f) for f in (defaults, *param_files, rate_file)),
+                     "--serial0", f"udpclient:127.0.0.1:{self.gcs_port}"]
+
+    def __exit__(self, *exc) -> None:
+        if getattr(self, "_process", None):
+            self._process.proc.kill()
+            self._process.stop()
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: float = 10.0, airframes=AIRFRAMES,
+                     log=print) -> list[Row]:
+    binary = Path(binary)
+    rows = []
+    for rate in rates:
+        log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate}")
+        with _ArduCopter(binary, "quad", speedup, rate):
+            rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(
+                f"udpin:127.0.0.1:{14550 + 10 * INSTANCE}", window_s, log)))
+        for airframe in airframes:
+            log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
+            params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
+            with SimDaemon(airframe, "ardupilot", INSTANCE, extra_args=["--no-log"]) as daemon:
+                with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, [params]):
+                    idle, hover = _measure(f"udpin:127.0.0.1:{14550 + 10 * INSTANCE}", window_s, log)
+                daemon._process.stop()
+                rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
+    return rows
+
+
+def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, airframes=AIRFRAMES,
+              log=print) -> list[Row]:
+    build = Path(build_dir)
+    if not (build / "bin" / "px4").exists():
+        raise FileNotFoundError(f"{build / 'bin' / 'px4'}: not a PX4 SITL build (px4_sitl_default)")
+    url = "udpin:127.0.0.1:14550"
+    rows = []
+    log(f"PX4 SIH (airframe {PX4_SIH_AUTOSTART}), PX4_SIM_SPEED_FACTOR={speed_factor:g}")
+    sih = _Px4Run(build, None, {"PX4_SIMULATOR": "sihsim", "PX4_SYS_AUTOSTART": PX4_SIH_AUTOSTART,
+                                "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"})
+    with sih:
+        rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
+    for airframe in airframes:
+        log(f"PX4 lockstep with sitl run --fast {airframe}")
+        with SimDaemon(airframe, "px4", INSTANCE, extra_args=["--fast", "--no-log"]) as daemon:
+            with _Px4Run(build, airframe, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
+                idle, hover = _measure(url, window_s, log)
+            daemon._process.stop()
+            rows.append(Row("PX4", f"sitl run {airframe}", None, idle, hover, *_daemon_figures(daemon)))
+    return rows
+
+
+class _Px4Run(Px4Sitl):
+    """Px4Sitl for one of our airframes, or (airframe None) for a built-in one chosen by env."""
+
+    def __init__(self, build: Path, airframe: str | None, env: dict[str, str]):
+        if airframe is not None:
+            super().__init__(build, airframe, INSTANCE, env=env)
+            return
+        self.build_dir, self.instance = build, INSTANCE
+        self.workdir = Path(tempfile.mkdtemp(prefix="bench-px4-"))
+        self.env = dict(os.environ, **env)
+        self.env.pop("PX4_SIM_MODEL", None)
+        self.argv = [build / "bin" / "px4", "-d", "-i", INSTANCE, "-w", self.workdir, build / "etc"]
+
+    def __exit__(self, *exc) -> None:
+        super().__exit__(*exc)
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def load() -> str:
+    return "load average " + ", ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def print_rows(rows: list[Row], log=print) -> None:
+    log(f"{'autopilot':10s} {'physics':22s} {'rate':>5s} {'idle':>7s} {'hover':>7s} {'ratio idle/hover':>17s} "
+        f"{'link us':>8s} {'plant us':>8s}")
+    builtin = {}
+    for r in rows:
+        if r.physics.startswith("built-in"):
+            builtin[(r.autopilot, r.rate_hz)] = r
+        ref = builtin.get((r.autopilot, r.rate_hz))
+        ratio = "" if ref is None or ref is r else f"{r.idle_speed / ref.idle_speed:.2f} / {r.hover_speed / ref.hover_speed:.2f}"
+        fmt = lambda v: "" if v is None else f"{v:.1f}"  # noqa: E731
+        log(f"{r.autopilot:10s} {r.physics:22s} {r.rate_hz or '':>5} {r.idle_speed:6.1f}x {r.hover_speed:6.1f}x "
+            f"{ratio:>17s} {fmt(r.link_us):>8s} {fmt(r.plant_us):>8s}")
+
+
+def run(px4_build=None, arducopter=None, rates=(1200,), window_s: float = 10.0, airframes=AIRFRAMES,
+        log=print) -> list[Row]:
+    """The side-by-side benchmark of every build given; prints the table, returns its rows."""
+    rows: list[Row] = []
+    log(f"tree {PROJECT} at {git_revision()}; start: {load()}")
+    if arducopter is None:
+        log("ArduCopter: skipped (no --arducopter BIN given)")
+    else:
+        rows += bench_arducopter(arducopter, rates, window_s=window_s, airframes=airframes, log=log)
+    if px4_build is None:
+        log("PX4: skipped (no --px4-build DIR given)")
+    else:
+        rows += bench_px4(px4_build, window_s=window_s, airframes=airframes, log=log)
+    log(f"end: {load()}")
+    print_rows(rows, log)
+    return rows
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "-C", str(PROJECT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+    except OSError:
+        return "?"
