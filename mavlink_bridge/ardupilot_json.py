@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import select
 import socket
 import struct
 import time
@@ -267,6 +266,9 @@ class ArduPilotJsonLink:
             self._sock.close()
             raise OSError(e.errno, f"cannot bind UDP {host}:{port} for ArduPilot's servo packets: {e.strerror} "
                                    "(another simulator on this instance? use another --instance)") from None
+        # one blocking receive per packet (no select before it), back every POLL_S to look at close()
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                              struct.pack("@ll", int(POLL_S), int(POLL_S % 1 * 1e6)))
         self.address = self._sock.getsockname()
         self.endpoint = f"udp:{self.address[0]}:{self.address[1]}"
         self._closed = False
@@ -341,8 +343,9 @@ class ArduPilotJsonLink:
         last_rx = time.monotonic()
         while not self._closed:
             try:
-                ready, _, _ = select.select([self._sock], [], [], POLL_S)
-                n, addr = self._sock.recvfrom_into(self._rx) if ready else (-1, None)
+                n, addr = self._sock.recvfrom_into(self._rx)
+            except BlockingIOError:         # SO_RCVTIMEO: POLL_S without a packet
+                n, addr = -1, None
             except ConnectionRefusedError:  # ICMP port unreachable after a reply to a vanished ArduPilot
                 self._warn("unreachable", "the last ArduPilot to send a servo packet is gone (port unreachable)")
                 continue

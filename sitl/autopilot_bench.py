@@ -118,7 +118,7 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
         for airframe in airframes:
             log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
             params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
-            with SimDaemon(airframe, "ardupilot", INSTANCE, extra_args=["--no-log"]) as daemon:
+            with SimDaemon(airframe, "ardupilot", INSTANCE) as daemon:
                 with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, [params]):
                     idle, hover = _measure(f"udpin:127.0.0.1:{14550 + 10 * INSTANCE}", window_s, log)
                 daemon._process.stop()
@@ -140,7 +140,7 @@ def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, air
         rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
     for airframe in airframes:
         log(f"PX4 lockstep with sitl run --fast {airframe}")
-        with SimDaemon(airframe, "px4", INSTANCE, extra_args=["--fast", "--no-log"]) as daemon:
+        with SimDaemon(airframe, "px4", INSTANCE, extra_args=["--fast"]) as daemon:
             with _Px4Run(build, airframe, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
                 idle, hover = _measure(url, window_s, log)
             daemon._process.stop()

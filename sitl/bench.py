@@ -85,7 +85,9 @@ def levels_of(airframe) -> list[str]:
 def bench_all(paths=None, seconds: float = 1.0, lockstep_steps: int = 3000) -> list[dict]:
     """Every airframe at every level; then, per airframe, the PX4 lockstep loop against the fake PX4
     (rows with ``link`` = ``px4_lockstep``, one per CPU placement: the daemon's own microseconds per
-    step beside the socket floor, mavlink_bridge/px4_bench.py)."""
+    step beside the socket floor, mavlink_bridge/px4_bench.py) and the ArduPilot JSON exchange
+    against a lean ArduCopter stand-in (``ardupilot_lockstep``, mavlink_bridge/ardupilot_bench.py)."""
+    from mavlink_bridge import ardupilot_bench
     from mavlink_bridge.px4_bench import bench_lockstep
     rows = []
     for path in paths or shipped_airframes():
@@ -94,4 +96,6 @@ def bench_all(paths=None, seconds: float = 1.0, lockstep_steps: int = 3000) -> l
             rows.append(bench_plant(airframe, level, seconds))
         if lockstep_steps:
             rows.extend({"link": "px4_lockstep", **row} for row in bench_lockstep(path, lockstep_steps))
+            rows.extend({"link": "ardupilot_lockstep", **row}
+                        for row in ardupilot_bench.bench_lockstep(path, lockstep_steps))
     return rows

@@ -121,10 +121,18 @@ def cmd_bench(args) -> int:
     print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'socket floor us':>16s} "
           f"{'plant us/step':>14s} {'steps/s':>8s} {'x real time':>12s}")
     for r in rows:
-        if "link" in r:
+        if r.get("link") == "px4_lockstep":
             print(f"{r['airframe']:16s} {r['placement']:14s} {r['daemon_us_per_step']:15.1f} "
                   f"{r['socket_floor_us_per_step']:16.1f} {r['plant_us_per_step']:14.1f} {r['steps_per_s']:8.0f} "
                   f"{r['real_time_factor']:12.1f}")
+    print("\nArduPilot JSON exchange at 1200 Hz against a lean ArduCopter stand-in (median of 3 runs; the daemon's"
+          "\nown CPU time per step, excluding the plant):")
+    print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'plant us/step':>14s} {'steps/s':>8s} "
+          f"{'x real time':>12s}")
+    for r in rows:
+        if r.get("link") == "ardupilot_lockstep":
+            print(f"{r['airframe']:16s} {r['placement']:14s} {r['daemon_us_per_step']:15.1f} "
+                  f"{r['plant_us_per_step']:14.1f} {r['steps_per_s']:8.0f} {r['real_time_factor']:12.1f}")
     return 0
 
 

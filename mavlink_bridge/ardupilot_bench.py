@@ -1,0 +1,98 @@
+"""``sitl bench`` figures of the ArduPilot JSON link: the daemon's own CPU time per exchange.
+
+The partner is a lean stand-in for ArduCopter in a subprocess (``python -m
+mavlink_bridge.ardupilot_bench --partner PORT``): it sends a servo packet (hover PWM, frame_count
++1), waits for the JSON reply, and sends the next at once, as ArduCopter does when it runs flat out
+(``--speedup`` high). The figures are those of ``px4_bench``: the daemon thread's CPU time in
+``link.next_step`` and ``link.publish`` and in the plant step, per step, per CPU placement, median of
+``repeats`` runs, and the wall-clock steps/s of the whole exchange.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+
+from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, encode_servo_packet
+from mavlink_bridge.px4_bench import ROOT, _pinned, placements
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.daemon import LoopStats, Pacer, run_loop
+from sitl.plant import Plant
+
+WARM_UP_STEPS = 250
+FRAME_RATE_HZ = 1200
+
+
+def _partner(port: int, steps: int, cpu: int | None) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "mavlink_bridge.ardupilot_bench", "--partner", str(port),
+                          "--steps", str(steps)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    if cpu is not None:
+        os.sched_setaffinity(p.pid, {cpu})
+    return p
+
+
+def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partner_cpu: int | None = None) -> dict:
+    """One run of ``steps`` exchanges against the lean partner; microseconds."""
+    airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
+    plant = Plant(airframe)
+    plant.warm_up()
+    link = ArduPilotJsonLink(airframe, port=0, idle_timeout_s=30.0, log=lambda s: None)
+    stats = LoopStats()
+    marks: dict = {}
+
+    def on_step(truth):
+        if stats.steps == WARM_UP_STEPS:
+            marks.update(t=time.perf_counter(), link=stats.link_s, plant=stats.plant_s)
+
+    with _pinned(daemon_cpu):
+        partner = _partner(link.address[1], WARM_UP_STEPS + steps, partner_cpu)
+        try:
+            run_loop(plant, link, Pacer(None), max_steps=WARM_UP_STEPS + steps, on_step=on_step, stats=stats,
+                     clock=time.thread_time)
+            wall = time.perf_counter() - marks["t"]
+        finally:
+            link.close()
+            partner.wait(timeout=30)
+    n = stats.steps - WARM_UP_STEPS
+    return {"airframe": airframe.name, "fidelity": plant.fidelity, "steps": n,
+            "daemon_us_per_step": (stats.link_s - marks["link"]) / n * 1e6,
+            "plant_us_per_step": (stats.plant_s - marks["plant"]) / n * 1e6,
+            "steps_per_s": n / wall, "real_time_factor": n / wall / FRAME_RATE_HZ}
+
+
+def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[dict]:
+    """One row per placement, the median of ``repeats`` runs of every figure."""
+    rows = []
+    for name, daemon_cpu, partner_cpu in placements():
+        runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu) for _ in range(repeats)]
+        row = {k: runs[0][k] for k in ("airframe", "fidelity", "steps")}
+        for k in ("daemon_us_per_step", "plant_us_per_step", "steps_per_s", "real_time_factor"):
+            row[k] = round(statistics.median(r[k] for r in runs), 1)
+        rows.append({"placement": name, **row})
+    return rows
+
+
+def serve_partner(port: int, steps: int) -> int:
+    """The lean ArduCopter: one servo packet, wait for the reply, next frame."""
+    pwm = [1500] * 4 + [1360] * 12
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(10.0)
+        for frame in range(steps):
+            s.sendto(encode_servo_packet(FRAME_RATE_HZ, frame, pwm), ("127.0.0.1", port))
+            try:
+                s.recv(65000)
+            except (socket.timeout, ConnectionRefusedError):
+                return 0                # the daemon stopped after its last step
+    return 0
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(prog="python -m mavlink_bridge.ardupilot_bench")
+    p.add_argument("--partner", type=int, required=True, metavar="PORT")
+    p.add_argument("--steps", type=int, required=True)
+    a = p.parse_args()
+    sys.exit(serve_partner(a.partner, a.steps))
