@@ -25,10 +25,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mavlink_bridge.autopilot_client import AutopilotClient
+from mavlink_bridge.autopilot_client import AutopilotClient, AutopilotError
 from sitl.flight_test import ARDUPILOT_HOME, PROJECT, Px4Sitl, SimDaemon, _Managed
 
-INSTANCE = 3                       # away from the default ports of a user's own runs
+INSTANCE = 57                      # away from the default ports of a user's own runs
 HOVER_ALTITUDE_M = 5.0
 PX4_SIH_AUTOSTART = "10040"        # sihsim_quadx
 AIRFRAMES = ("quad_x", "tricopter")
@@ -63,8 +63,18 @@ def _measure(url: str, window_s: float, log) -> tuple[float, float]:
         ap.wait_ready(timeout_s=300)
         idle = _speed(ap, window_s)
         log(f"    idle {idle:.1f}x; arming")
-        ap.arm(timeout_s=180)
-        ap.takeoff(HOVER_ALTITUDE_M, timeout_s=180)
+        # the auto-disarm on the ground (10 s of sim time) is a fraction of a second of wall time here
+        ap.set_param(*(("COM_DISARM_PRFLT", -1.0) if ap.is_px4 else ("DISARM_DELAY", 0.0)))
+        for attempt in range(5):   # at 20-100x the GCS stream can drop a COMMAND_ACK: ask again
+            try:
+                if not ap.armed:
+                    ap.arm(timeout_s=180)
+                ap.takeoff(HOVER_ALTITUDE_M, timeout_s=180)
+                break
+            except AutopilotError as e:
+                log(f"    {e}; again")
+        else:
+            raise AutopilotError("no take-off after 5 attempts")
         hover = _speed(ap, window_s)
         log(f"    hover {hover:.1f}x")
         return idle, hover
