@@ -61,7 +61,8 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
     return {"airframe": airframe.name, "fidelity": plant.fidelity, "steps": n,
             "daemon_us_per_step": (stats.link_s - marks["link"]) / n * 1e6,
             "plant_us_per_step": (stats.plant_s - marks["plant"]) / n * 1e6,
-            "steps_per_s": n / wall, "real_time_factor": n / wall / FRAME_RATE_HZ}
+            "steps_per_s": n / wall, "real_time_factor": n / wall / FRAME_RATE_HZ,
+            "step_us": 1_000_000 // FRAME_RATE_HZ}
 
 
 def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[dict]:
@@ -69,7 +70,7 @@ def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[d
     rows = []
     for name, daemon_cpu, partner_cpu in placements():
         runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu) for _ in range(repeats)]
-        row = {k: runs[0][k] for k in ("airframe", "fidelity", "steps")}
+        row = {k: runs[0][k] for k in ("airframe", "fidelity", "steps", "step_us")}
         for k in ("daemon_us_per_step", "plant_us_per_step", "steps_per_s", "real_time_factor"):
             row[k] = round(statistics.median(r[k] for r in runs), 1)
         rows.append({"placement": name, **row})

@@ -169,7 +169,7 @@ class OutputDecoder:
         """The commands of one set of 16 or 32 PWM values, in arrays of their own."""
         if len(pwm_us) < self.highest_channel:
             raise ValueError(f"packet has {len(pwm_us)} channels, the airframe uses SERVO{self.highest_channel}")
-        packet = np.frombuffer(encode_servo_packet(1, 0, pwm_us), np.uint8)
+        packet = np.frombuffer(bytearray(encode_servo_packet(1, 0, pwm_us)), np.uint8)   # writable, as the link's
         status = self.decode_packet(packet, packet.size)
         if status != ardupilot_wire.OK:
             raise ValueError(f"cannot decode {len(pwm_us)} PWM values: {_REASONS[status]}")
@@ -282,15 +282,18 @@ class ArduPilotJsonLink:
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the decoder and both reply writers before the port
         opens: no exchange with ArduPilot may wait for a compile."""
-        packet = np.frombuffer(encode_servo_packet(1200, 0, [0] * 16), np.uint8)
-        self.decoder.decode_packet(packet, packet.size)
+        packet = encode_servo_packet(1200, 0, [0] * 16)
+        self._rx[:len(packet)] = packet              # the very buffer (and so the array type) of the run
+        self.decoder.decode_packet(self._rx_array, len(packet))
         self.decoder.reset()
         ardupilot_wire.write_reply(self._out, 0, self._record, True, True)
         x = np.zeros(13)
         x[6] = 1.0
         rotors = self._rpm_slot.size
+        drive_state = np.zeros((rotors, 2))          # rotor speeds are a strided column of it, as in the plant
         ardupilot_wire.write_reply_from_plant(self._out, self._record, 0, x, np.zeros(3), 9.8, np.zeros(2 * rotors + 4),
-                                              rotors, np.zeros(rotors), np.zeros(3), self._rpm_slot, RAD_S_TO_RPM, True)
+                                              rotors, drive_state[:, 0], np.zeros(3), self._rpm_slot, RAD_S_TO_RPM,
+                                              True)
 
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:

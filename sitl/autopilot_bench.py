@@ -188,7 +188,8 @@ def print_rows(rows: list[Row], log=print) -> None:
         if r.physics.startswith("built-in"):
             builtin[(r.autopilot, r.rate_hz)] = r
         ref = builtin.get((r.autopilot, r.rate_hz))
-        ratio = "" if ref is None or ref is r else f"{r.idle_speed / ref.idle_speed:.2f} / {r.hover_speed / ref.hover_speed:.2f}"
+        ratio = "" if ref is None or ref is r else \
+            f"{r.idle_speed / ref.idle_speed:.2f} / {r.hover_speed / ref.hover_speed:.2f}"
         fmt = lambda v: "" if v is None else f"{v:.1f}"  # noqa: E731
         log(f"{r.autopilot:10s} {r.physics:22s} {r.rate_hz or '':>5} {r.idle_speed:6.1f}x {r.hover_speed:6.1f}x "
             f"{ratio:>17s} {fmt(r.link_us):>8s} {fmt(r.plant_us):>8s}")

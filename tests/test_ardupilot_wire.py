@@ -143,8 +143,8 @@ def test_arducopter_scanner_reads_every_field_of_the_compiled_reply(link, keytab
     fields = parser.feed(reply_of(link, truth))
     assert fields is not None, parser.rejected
     assert fields["timestamp"] == 98.765432
-    for key, value in (("imu.gyro", truth.angular_velocity_frd_rad_s), ("imu.accel_body", truth.specific_force_frd_m_s2),
-                       ("position", truth.position_ned_m), ("quaternion", truth.quaternion_wxyz),
+    for key, value in (("imu.gyro", truth.angular_velocity_frd_rad_s),
+                       ("imu.accel_body", truth.specific_force_frd_m_s2), ("position", truth.position_ned_m), ("quaternion", truth.quaternion_wxyz),
                        ("velocity", truth.velocity_ned_m_s)):
         assert fields[key] == pytest.approx(list(value), abs=5e-10)
     if keytable is KEYTABLE_46:
@@ -208,7 +208,8 @@ def test_compiled_decoder_follows_the_documented_pwm_mapping(tri):
         c = d.decode(tuple(pwm))
         for k, ch in enumerate(o.motor_channels):
             p = pwm[ch - 1]
-            expect = 0.0 if p == 0 else min(1.0, max(0.0, (p - o.motor_pwm_min_us) / (o.motor_pwm_max_us - o.motor_pwm_min_us)))
+            span = o.motor_pwm_max_us - o.motor_pwm_min_us
+            expect = 0.0 if p == 0 else min(1.0, max(0.0, (p - o.motor_pwm_min_us) / span))
             assert c.rotor_throttle[k] == expect
         p = pwm[o.servo_channels[0] - 1]
         if p:

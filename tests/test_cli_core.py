@@ -37,9 +37,13 @@ def test_bench_json_lists_each_fidelity_of_the_airframe():
     assert {"mechanical", "first_order"} <= levels
     for r in rows:
         assert r["airframe"] == "quad_x" and r["steps_per_s"] > 0
-        assert abs(r["real_time_factor"] - r["steps_per_s"] / 250.0) < 0.1
+        assert abs(r["real_time_factor"] - r["steps_per_s"] * r.get("step_us", 4000) * 1e-6) < 0.1
     lockstep = [r for r in rows if r.get("link") == "px4_lockstep"]
     # one row per CPU placement of the fake PX4 (same CPU, separate CPUs), each beside its socket floor
     assert [r["placement"] for r in lockstep] == [name for name, _, _ in placements()]
     for r in lockstep:
         assert r["daemon_us_per_step"] > 0 and r["socket_floor_us_per_step"] > 0 and r["lockstep_timeouts"] == 0
+    ardupilot = [r for r in rows if r.get("link") == "ardupilot_lockstep"]
+    assert [r["placement"] for r in ardupilot] == [name for name, _, _ in placements()]
+    for r in ardupilot:                  # 1200 Hz exchanges with the lean ArduCopter stand-in
+        assert r["step_us"] == 833 and r["daemon_us_per_step"] > 0 and r["plant_us_per_step"] > 0

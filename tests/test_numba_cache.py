@@ -36,3 +36,36 @@ def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_ardupilot_link_has_its_per_step_code_compiled_before_it_listens():
+    """ArduCopter waits 100 ms for each reply: the decoder and both reply writers are compiled (or
+    loaded from the cache) for the very argument types of a run by the time the port is open, so
+    that 20 exchanges through the daemon loop compile nothing more."""
+    probe = """
+import socket, threading
+from mavlink_bridge import ardupilot_wire as w
+from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, encode_servo_packet
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.daemon import Pacer, run_loop
+from sitl.plant import Plant
+airframe = load_airframe(resolve_airframe_path('tricopter'))
+plant = Plant(airframe)
+plant.warm_up()
+link = ArduPilotJsonLink(airframe, port=0)
+fs = [w.decode_servo_packet, w.write_reply, w.write_reply_from_plant]
+before = [len(f.signatures) for f in fs]
+def arducopter():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(10)
+        for frame in range(20):
+            s.sendto(encode_servo_packet(1200, frame, [1500] * 16), link.address)
+            s.recv(65000)
+threading.Thread(target=arducopter).start()
+run_loop(plant, link, Pacer(None), max_steps=20)
+print(before, [len(f.signatures) for f in fs])
+link.close()
+"""
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[1, 1, 1] [1, 1, 1]"
