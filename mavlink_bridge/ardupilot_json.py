@@ -255,8 +255,8 @@ class ArduPilotJsonLink:
         self._out = np.zeros(ardupilot_wire.REPLY_BUFFER, np.uint8)
         self._out_view = memoryview(self._out)
         self._record = np.zeros(ardupilot_wire.RECORD_SIZE)
-        slot = {ch: ch - 1 for ch in self.decoder.outputs.motor_channels if ch <= RPM_CHANNELS}
-        self._rpm_slot = np.array([slot.get(ch, -1) for ch in self.decoder.outputs.motor_channels], np.int64)
+        self._rpm_slot = np.array([ch - 1 if ch <= RPM_CHANNELS else -1                 # rpm_n of each rotor
+                                   for ch in self.decoder.outputs.motor_channels], np.int64)
         self._request = StepRequest(ActuatorCommands(self.decoder.throttle, self.decoder.servo_angle), 0)
         self._warm_up_codec()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
