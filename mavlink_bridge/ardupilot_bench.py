@@ -27,16 +27,18 @@ WARM_UP_STEPS = 250
 FRAME_RATE_HZ = 1200
 
 
-def _partner(port: int, steps: int, cpu: int | None) -> subprocess.Popen:
+def _partner(port: int, steps: int, cpu: int | None, rate_hz: int) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-m", "mavlink_bridge.ardupilot_bench", "--partner", str(port),
-                          "--steps", str(steps)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                          "--steps", str(steps), "--rate", str(rate_hz)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE)
     if cpu is not None:
         os.sched_setaffinity(p.pid, {cpu})
     return p
 
 
-def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partner_cpu: int | None = None) -> dict:
-    """One run of ``steps`` exchanges against the lean partner; microseconds."""
+def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partner_cpu: int | None = None,
+                 rate_hz: int = FRAME_RATE_HZ) -> dict:
+    """One run of ``steps`` exchanges at ``rate_hz`` (SIM_RATE_HZ) against the lean partner; microseconds."""
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     plant = Plant(airframe)
     plant.warm_up()
@@ -49,7 +51,7 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
             marks.update(t=time.perf_counter(), link=stats.link_s, plant=stats.plant_s)
 
     with _pinned(daemon_cpu):
-        partner = _partner(link.address[1], WARM_UP_STEPS + steps, partner_cpu)
+        partner = _partner(link.address[1], WARM_UP_STEPS + steps, partner_cpu, rate_hz)
         try:
             run_loop(plant, link, Pacer(None), max_steps=WARM_UP_STEPS + steps, on_step=on_step, stats=stats,
                      clock=time.thread_time)
@@ -61,15 +63,14 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
     return {"airframe": airframe.name, "fidelity": plant.fidelity, "steps": n,
             "daemon_us_per_step": (stats.link_s - marks["link"]) / n * 1e6,
             "plant_us_per_step": (stats.plant_s - marks["plant"]) / n * 1e6,
-            "steps_per_s": n / wall, "real_time_factor": n / wall / FRAME_RATE_HZ,
-            "step_us": 1_000_000 // FRAME_RATE_HZ}
+            "steps_per_s": n / wall, "real_time_factor": n / wall / rate_hz, "step_us": 1_000_000 // rate_hz}
 
 
-def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[dict]:
+def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3, rate_hz: int = FRAME_RATE_HZ) -> list[dict]:
     """One row per placement, the median of ``repeats`` runs of every figure."""
     rows = []
     for name, daemon_cpu, partner_cpu in placements():
-        runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu) for _ in range(repeats)]
+        runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu, rate_hz) for _ in range(repeats)]
         row = {k: runs[0][k] for k in ("airframe", "fidelity", "steps", "step_us")}
         for k in ("daemon_us_per_step", "plant_us_per_step", "steps_per_s", "real_time_factor"):
             row[k] = round(statistics.median(r[k] for r in runs), 1)
@@ -77,13 +78,13 @@ def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[d
     return rows
 
 
-def serve_partner(port: int, steps: int) -> int:
+def serve_partner(port: int, steps: int, rate_hz: int) -> int:
     """The lean ArduCopter: one servo packet, wait for the reply, next frame."""
     pwm = [1500] * 4 + [1360] * 12
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.settimeout(10.0)
         for frame in range(steps):
-            s.sendto(encode_servo_packet(FRAME_RATE_HZ, frame, pwm), ("127.0.0.1", port))
+            s.sendto(encode_servo_packet(rate_hz, frame, pwm), ("127.0.0.1", port))
             try:
                 s.recv(65000)
             except (socket.timeout, ConnectionRefusedError):
@@ -95,5 +96,6 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m mavlink_bridge.ardupilot_bench")
     p.add_argument("--partner", type=int, required=True, metavar="PORT")
     p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--rate", type=int, default=FRAME_RATE_HZ, help="frame_rate of the packets (SIM_RATE_HZ)")
     a = p.parse_args()
-    sys.exit(serve_partner(a.partner, a.steps))
+    sys.exit(serve_partner(a.partner, a.steps, a.rate))
