@@ -114,6 +114,11 @@ def add_trim(sub) -> None:
 
 # --- sitl bench ---------------------------------------------------------------------------------
 def cmd_bench(args) -> int:
+    if args.px4_build or args.arducopter:
+        from .autopilot_bench import run
+        run(args.px4_build, args.arducopter, rates=args.sim_rate or [1200], window_s=args.window,
+            airframes=args.airframe or ("quad_x", "tricopter"))
+        return 0
     from .bench import bench_all
     paths = [resolve_airframe_path(a) for a in args.airframe] if args.airframe else None
     rows = bench_all(paths, seconds=args.seconds, lockstep_steps=0 if args.no_lockstep else args.lockstep_steps)
@@ -130,10 +135,18 @@ def cmd_bench(args) -> int:
     print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'socket floor us':>16s} "
           f"{'plant us/step':>14s} {'steps/s':>8s} {'x real time':>12s}")
     for r in rows:
-        if "link" in r:
+        if r.get("link") == "px4_lockstep":
             print(f"{r['airframe']:16s} {r['placement']:14s} {r['daemon_us_per_step']:15.1f} "
                   f"{r['socket_floor_us_per_step']:16.1f} {r['plant_us_per_step']:14.1f} {r['steps_per_s']:8.0f} "
                   f"{r['real_time_factor']:12.1f}")
+    print("\nArduPilot JSON exchange at 1200 Hz against a lean ArduCopter stand-in (median of 3 runs; the daemon's"
+          "\nown CPU time per step, excluding the plant):")
+    print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'plant us/step':>14s} {'steps/s':>8s} "
+          f"{'x real time':>12s}")
+    for r in rows:
+        if r.get("link") == "ardupilot_lockstep":
+            print(f"{r['airframe']:16s} {r['placement']:14s} {r['daemon_us_per_step']:15.1f} "
+                  f"{r['plant_us_per_step']:14.1f} {r['steps_per_s']:8.0f} {r['real_time_factor']:12.1f}")
     return 0
 
 
@@ -146,6 +159,12 @@ def add_bench(sub) -> None:
     p.add_argument("--lockstep-steps", type=options.ranged_int(1, 10 ** 7, "a step count"), default=3000, metavar="N",
                    help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
+    real = p.add_argument_group("real autopilots, their built-in physics against sitl run (docs/performance.md)")
+    real.add_argument("--px4-build", metavar="DIR", help="PX4 SITL build (build/px4_sitl_default)")
+    real.add_argument("--arducopter", metavar="BIN", help="ArduCopter SITL binary (build/sitl/bin/arducopter)")
+    real.add_argument("--sim-rate", type=int, action="append", metavar="HZ",
+                      help="ArduCopter SIM_RATE_HZ, both sides (repeatable; default 1200)")
+    real.add_argument("--window", type=float, default=10.0, help="wall seconds per speed measurement (default 10)")
     p.set_defaults(func=cmd_bench)
 
 

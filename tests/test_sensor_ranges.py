@@ -56,10 +56,27 @@ def test_a_tumbling_vehicle_saturates_the_gyro_and_the_truth_stays_unclipped():
         assert np.max(np.abs(gyro)) == pytest.approx(full)                             # +-2000 deg/s
         assert gyro[0] == pytest.approx(full)
         assert np.abs(gyro[1:] - t.angular_velocity_frd_rad_s[1:]).max() < 0.1     # in range: as it is
-    # the ArduPilot JSON link sends the same saturated IMU
+    # the ArduPilot JSON link sends the same saturated IMU: the reference encoder, and the compiled
+    # writer from a Truth and from the plant's arrays (the daemon loop's path)
+    expected = [full, *truths[-1].angular_velocity_frd_rad_s[1:]]
     msg = json.loads(encode_reply(truths[-1], ranges=SensorRanges.from_airframe(airframe)))
-    assert msg["imu"]["gyro"] == pytest.approx([full, *truths[-1].angular_velocity_frd_rad_s[1:]])
-    assert truths[-1].angular_velocity_frd_rad_s[0] > 100.0
+    assert msg["imu"]["gyro"] == pytest.approx(expected)
+    plant = Plant(airframe)
+    state = plant.x.copy()
+    state[POS + 2] = -200.0
+    state[RATE:RATE + 3] = TUMBLE_RAD_S
+    plant.reset(state)
+    plant.step(ActuatorCommands.idle(len(airframe.rotors), len(airframe.servos)), 4000)
+    link = ArduPilotJsonLink(airframe, port=0)
+    try:
+        for publish in (lambda: link.publish(plant.truth()), lambda: link.publish_plant(plant)):
+            link._reply_pending = True            # as after a servo packet; no peer, so nothing is sent
+            publish()
+            sent = json.loads(link.last_reply)
+            assert sent["imu"]["gyro"] == pytest.approx([full, *plant.truth().angular_velocity_frd_rad_s[1:]], abs=1e-8)
+    finally:
+        link.close()
+    assert plant.truth().angular_velocity_frd_rad_s[0] > 140.0 and truths[-1].angular_velocity_frd_rad_s[0] > 100.0
 
 
 def test_a_crash_saturates_the_accelerometer_at_16_g():
