@@ -68,4 +68,4 @@ link.close()
 """
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[1, 1, 1] [1, 1, 1]"
+    assert out.stdout.strip() == "[1, 1, 1, 1] [1, 1, 1, 1]"
