@@ -381,3 +381,62 @@ class FakeArduPilot:
             self.record.position.append(fields["position"])
             self.record.pwm.append(tuple(pwm))
         return self.record
+
+
+def main(argv=None) -> int:
+    """``python -m mavlink_bridge.fake_ardupilot``: the stand-in ArduCopter as a process of its own, as
+    ``arducopter -I N --model JSON`` is: servo packets to UDP 127.0.0.1:9002+10N; either a scripted
+    take-off, hold and landing on sim time (``--fly``, reproducible), or, with ``--gcs-port``, what a
+    ground station commands (mavlink_bridge/fake_copter_gcs.py) until SIGTERM/SIGINT."""
+    import argparse
+    import signal
+    import sys
+    import threading
+    from pathlib import Path
+
+    from sitl.airframe import load_airframe, resolve_airframe_path
+    from sitl.ardupilot_params import read_parm
+    from sitl.px4_airframe import MAV_TYPES
+
+    p = argparse.ArgumentParser(prog="python -m mavlink_bridge.fake_ardupilot", description=main.__doc__.split("\n")[0])
+    p.add_argument("--airframe", default="quad_x", help="shipped airframe: its ardupilot_params/<name>.parm is read")
+    p.add_argument("--instance", type=int, default=0, help="ArduPilot instance N (-I N): JSON port 9002+10N")
+    p.add_argument("--frame-rate", type=int, default=400, help="servo packets per second of sim time")
+    p.add_argument("--gcs-port", type=int, default=None, help="ground-station UDP port (SERIAL0 udpclient)")
+    p.add_argument("--fly", default="5,5", metavar="ALT,HOLD",
+                   help="without --gcs-port: climb to ALT m, hold HOLD s, land (default 5,5)")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds of sim time")
+    a = p.parse_args(argv)
+    airframe = load_airframe(resolve_airframe_path(a.airframe))
+    parm = Path(__file__).resolve().parent.parent / "ardupilot_params" / f"{airframe.name}.parm"
+    copter = FakeArduPilot(read_parm(parm.read_text()), ("127.0.0.1", 9002 + 10 * a.instance),
+                           frame_rate_hz=a.frame_rate)
+    try:
+        if a.gcs_port is None:
+            altitude_m, hold_s = (float(v) for v in a.fly.split(","))
+            print(f"fake ArduCopter {airframe.name}: JSON to udp:127.0.0.1:{copter.target[1]}, flying "
+                  f"{altitude_m:g} m for {hold_s:g} s", flush=True)
+            record = copter.fly(altitude_m, hold_s, timeout_s=a.timeout)
+            print(f"landed: {record.replies} frames, sim_time_s={record.time_s[-1]:.2f}", flush=True)
+            return 0
+        from mavlink_bridge.fake_copter_gcs import FakeCopterGcs
+        gcs = FakeCopterGcs(a.gcs_port, MAV_TYPES.get(len(airframe.rotors), (2, ""))[0])
+        stop = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+        print(f"fake ArduCopter {airframe.name}: JSON to udp:127.0.0.1:{copter.target[1]}, ground station "
+              f"-> udp:127.0.0.1:{a.gcs_port}", flush=True)
+        try:
+            copter.serve(gcs, timeout_s=a.timeout, stop=stop)
+        finally:
+            gcs.close()
+        return 0
+    except (TimeoutError, OSError) as e:
+        print(f"fake ArduCopter: {e}", file=sys.stderr, flush=True)
+        return 1
+    finally:
+        copter.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

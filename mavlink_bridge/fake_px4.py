@@ -71,6 +71,15 @@ def demo_mission(altitude_m: float = 5.0, side_m: float = 5.0) -> list[Waypoint]
             Waypoint((0, 0, a), 0.0, 2.0, "yaw back")]
 
 
+def standard_mission(altitude_m: float = 10.0, hold_s: float = 20.0, side_m: float = 20.0) -> list[Waypoint]:
+    """The standard flight of sitl/flight_test.py on sim time: take off, hold, a four-waypoint square
+    (corners held for no time), back over the take-off point; landing follows."""
+    a, s = -altitude_m, side_m
+    return [Waypoint((0, 0, a), 0.0, hold_s, "hold"), Waypoint((s, 0, a), 0.0, 0.0, "square 1"),
+            Waypoint((s, s, a), 0.0, 0.0, "square 2"), Waypoint((0, s, a), 0.0, 0.0, "square 3"),
+            Waypoint((0, 0, a), 0.0, 0.0, "square 4")]
+
+
 @dataclass
 class HoldRecord:
     label: str
@@ -446,7 +455,9 @@ def main(argv=None) -> int:
                         "bound to 18570+N")
     p.add_argument("--port", type=int, default=None, help="simulator port (default from --instance)")
     p.add_argument("--udp", action="store_true")
-    p.add_argument("--mission", choices=("hover", "demo"), default="hover")
+    p.add_argument("--mission", choices=("hover", "demo", "standard"), default="hover")
+    p.add_argument("--flight", default="10,20,20", metavar="ALT,HOLD,SIDE",
+                   help="--mission standard: altitude m, hold s, side of the square m (default 10,20,20)")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds of wall clock: for the mission (default 300), or to serve a GCS (default: no limit)")
     p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
@@ -469,8 +480,16 @@ def main(argv=None) -> int:
         return 0
     airframe = load_airframe(resolve_airframe_path(a.airframe))
     if a.gcs_port is None:
-        mission = hover_mission() if a.mission == "hover" else demo_mission()
-        flight = FakePx4(airframe, mission, port=port, udp=a.udp).run(300.0 if a.timeout is None else a.timeout)
+        mission = {"hover": hover_mission, "demo": demo_mission,
+                   "standard": lambda: standard_mission(*(float(v) for v in a.flight.split(",")))}[a.mission]()
+        print(f"fake PX4 {airframe.name}: simulator on {'udp' if a.udp else 'tcp'}:127.0.0.1:{port}, "
+              f"flying the {a.mission} mission", flush=True)
+        try:
+            flight = FakePx4(airframe, mission, port=port, udp=a.udp, sysid=1 + a.instance).run(
+                300.0 if a.timeout is None else a.timeout)
+        except (TimeoutError, ConnectionError) as e:
+            print(f"fake PX4: {e}", flush=True)
+            return 1
         for line in flight.log:
             print(line)
         print(f"completed={flight.completed} max_altitude_m={flight.max_altitude_m:.2f} "

@@ -458,7 +458,10 @@ class Px4Link:
         if self._state_interval_us > 0 and t >= self._next_state_us:
             end = enc.hil_state_quaternion_into(end, t, truth, self._projection_origin)
             self.stats.state_messages += 1
-            self._next_state_us = max(self._next_state_us + self._state_interval_us, t - self._state_interval_us + 1)
+            # on the sim clock's grid of the interval, so the states PX4 sees do not depend on the
+            # (wall-clock) step at which its SET_MESSAGE_INTERVAL arrived: a stand-in is then bit-for-bit
+            # reproducible (docs/campaign.md)
+            self._next_state_us = (t // self._state_interval_us + 1) * self._state_interval_us
         self._sent_time_us = t
         if not self.transport.send(enc.out[:end]):
             self._end_session("PX4 closed the connection")

@@ -147,6 +147,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
     p.add_argument("--px4-battery-port", type=int, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
+    p.add_argument("--sensor-seed", type=int, default=0, metavar="N",
+                   help="seed of the PX4 link's sensor noise (sitl/sensors.py; default 0)")
     from sitl.monitoring import add_monitoring_arguments
     add_monitoring_arguments(p)
 
@@ -154,7 +156,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 def run_command(args: argparse.Namespace) -> int:
     """``sitl run``: serve one autopilot until interrupted. Returns the exit code."""
     from sitl.plant import Plant
-    from sitl.sensors import Home
+    from sitl.sensors import Home, SensorConfig
 
     try:
         airframe = load_airframe(resolve_airframe_path(args.airframe))
@@ -164,7 +166,8 @@ def run_command(args: argparse.Namespace) -> int:
         home = Home.from_env()
         plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
         plant.warm_up()
-        kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
+        kw = {"home": home, "battery_port": args.px4_battery_port,
+              "sensor_config": SensorConfig(seed=args.sensor_seed)} if args.autopilot == "px4" else {}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
         from sitl.monitoring import attach_monitoring
         try:

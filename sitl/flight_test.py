@@ -10,16 +10,19 @@ the plant's truth, each a small object that cleans up after itself.
 `SimDaemon` runs `sitl run` as a subprocess; `TruthMonitor` reads the plant's truth from the
 daemon's monitoring MAVLink system (docs/monitoring.md) and changes its live parameters (wind,
 faults); `ArduCopterSitl` and `Px4Sitl` start the autopilots' own SITL builds with this project's
-parameter or airframe files, `FakePx4Process` the stand-in PX4 that CI flies instead;
+parameter or airframe files, `FakePx4Process` and `FakeArduCopterProcess` the stand-ins that CI
+flies instead (each a process of its own, on the ports of its instance: sitl/instances.py);
 `fly_standard_flight` is the flight the issues ask for (take off to 10 m, hold 20 s, a four-waypoint
 mission, land) measured against the truth. The pytest fixtures are
 in sitl/pytest_plugin.py. Every socket is on 127.0.0.1.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -33,9 +36,22 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavlink_bridge.autopilot_client import AutopilotClient, distance_to_path  # noqa: E402
 
+from .instances import MONITOR_BASE_PORT  # noqa: E402
+
 PROJECT = Path(__file__).resolve().parent.parent
-MONITOR_BASE_PORT = 15600
 ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0, 0.0)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the thread that started it goes (Linux prctl
+    PR_SET_PDEATHSIG), so a killed test or campaign worker leaves no daemon or autopilot behind."""
+    _PRCTL(1, signal.SIGTERM)
+
+
+try:
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):           # not Linux: children outlive a killed parent
+    _PRCTL = None
 
 
 class _Process:
@@ -46,7 +62,8 @@ class _Process:
         self.lines: list[str] = []
         self._log = open(log_path, "w") if log_path else None
         self.proc = subprocess.Popen(self.argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, bufsize=1)
+                                     stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                     preexec_fn=_die_with_parent if _PRCTL else None)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -233,10 +250,11 @@ class Px4Sitl(_Managed):
 
     The airframe file (`px4/airframes/<number>_<name>`, written by `sitl px4-airframe --write`) is
     copied into the build's ROMFS and selected with PX4_SYS_AUTOSTART; PX4 connects to the daemon on
-    TCP 4560 + N and sends its ground-station stream to UDP 14550 from 18570 + N."""
+    TCP 4560 + N. Every instance sends its ground-station stream to the one UDP 14550 (from 18570 + N),
+    so the client listens where instance N's API link sends, UDP 14540 + N (from 14580 + N): one port
+    per instance, as MAVSDK uses for several vehicles, so flights side by side never share a link."""
 
     log_name = "px4.log"
-    gcs_url = "udpin:127.0.0.1:14550"
 
     def __init__(self, build_dir: str | Path, airframe: str, instance: int = 0, workdir: Path | None = None,
                  env: dict[str, str] | None = None):
@@ -248,7 +266,9 @@ class Px4Sitl(_Managed):
         self.airframe_file = matches[0]
         self.autostart = self.airframe_file.name.split("_", 1)[0]
         target = self.build_dir / "etc" / "init.d-posix" / "airframes" / self.airframe_file.name
-        shutil.copyfile(self.airframe_file, target)
+        partial = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}")
+        shutil.copyfile(self.airframe_file, partial)
+        os.replace(partial, target)         # atomic: a PX4 starting beside us never reads half a file
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="px4-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.instance = instance
@@ -256,22 +276,58 @@ class Px4Sitl(_Managed):
         self.env.pop("PX4_SIM_MODEL", None)
         self.argv = [self.build_dir / "bin" / "px4", "-d", "-i", instance, "-w", self.workdir, self.build_dir / "etc"]
 
+    @property
+    def gcs_url(self) -> str:
+        return f"udpin:127.0.0.1:{14540 + self.instance}"
+
 
 class FakePx4Process(_Managed):
     """The stand-in PX4 (mavlink_bridge/fake_px4.py) with PX4 v1.16's ground-station behaviour
     (mavlink_bridge/fake_px4_gcs.py), as a subprocess: what CI flies the client against instead of
     a PX4 build. Like PX4 instance N it connects to the daemon on TCP 4560 + N, has sysid 1 + N and
-    sends its ground-station stream from UDP 18570 + N, to ``gcs_port`` (PX4: 14550)."""
+    sends its ground-station stream from UDP 18570 + N, to ``gcs_port`` (default 14540 + N, where
+    Px4Sitl's client listens too). With ``mission`` = (altitude m, hold s, side m) it flies the
+    standard flight on its own, timed by sim time (reproducible), and exits when it has landed."""
 
     log_name = "fake_px4.log"
     ready_line = "fake PX4"
 
-    def __init__(self, airframe: str, instance: int = 0, gcs_port: int = 14550, workdir: Path | None = None):
+    def __init__(self, airframe: str, instance: int = 0, gcs_port: int | None = None, workdir: Path | None = None,
+                 mission: tuple[float, float, float] | None = None):
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="fake-px4-"))
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.instance, self.gcs_port = instance, gcs_port
-        self.argv = [sys.executable, "-m", "mavlink_bridge.fake_px4", "--airframe", airframe, "--instance", instance,
-                     "--gcs-port", gcs_port]
+        self.instance = instance
+        self.gcs_port = 14540 + instance if gcs_port is None else gcs_port
+        self.argv = [sys.executable, "-m", "mavlink_bridge.fake_px4", "--airframe", airframe, "--instance", instance]
+        if mission is None:
+            self.argv += ["--gcs-port", self.gcs_port]
+        else:
+            self.argv += ["--mission", "standard", "--flight", ",".join(f"{v:g}" for v in mission)]
+        self.env = dict(os.environ, PYTHONPATH=str(PROJECT), PYTHONUNBUFFERED="1")
+
+    @property
+    def gcs_url(self) -> str:
+        return f"udpin:127.0.0.1:{self.gcs_port}"
+
+
+class FakeArduCopterProcess(_Managed):
+    """The stand-in ArduCopter (mavlink_bridge/fake_ardupilot.py, with fake_copter_gcs.py's ground-station
+    side) as a subprocess, on the ports of ArduPilot instance N: JSON to UDP 9002 + 10N, SERIAL0 to
+    ``gcs_port`` (default 14550 + 10N, like ArduCopterSitl). With ``flight`` = (altitude m, hold s) it
+    climbs, holds and lands on its own, timed by sim time (reproducible), and exits."""
+
+    log_name = "fake_arducopter.log"
+    ready_line = "fake ArduCopter"
+
+    def __init__(self, airframe: str, instance: int = 0, gcs_port: int | None = None, workdir: Path | None = None,
+                 flight: tuple[float, float] | None = None):
+        self.workdir = Path(workdir or tempfile.mkdtemp(prefix="fake-arducopter-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.instance = instance
+        self.gcs_port = 14550 + 10 * instance if gcs_port is None else gcs_port
+        self.argv = [sys.executable, "-m", "mavlink_bridge.fake_ardupilot", "--airframe", airframe,
+                     "--instance", instance]
+        self.argv += ["--gcs-port", self.gcs_port] if flight is None else ["--fly", ",".join(f"{v:g}" for v in flight)]
         self.env = dict(os.environ, PYTHONPATH=str(PROJECT), PYTHONUNBUFFERED="1")
 
     @property

@@ -1,41 +1,25 @@
 """The scripted flight-test API in CI: the daemon as a subprocess, the fake ArduCopter flying what the
 ground-station client commands over real UDP, the truth read from the monitoring link, a wind set in
-flight through it. The same flight as tests/test_flight_real_autopilots.py, smaller."""
+flight through it. The same flight as tests/test_flight_real_autopilots.py, smaller. The daemon and
+the fake are processes of their own on an instance the fixtures reserve (CI also runs these with -n 2)."""
 from __future__ import annotations
-
-import threading
 
 import pytest
 
 from mavlink_bridge.autopilot_client import AutopilotClient
-from mavlink_bridge.fake_ardupilot import FakeArduPilot
-from mavlink_bridge.fake_copter_gcs import FakeCopterGcs
-from sitl.ardupilot_params import read_parm
-from sitl.flight_test import PROJECT, SimDaemon, fly_standard_flight
-
-INSTANCE = 23
-GCS_PORT = 14550 + 10 * INSTANCE
+from sitl.flight_test import fly_standard_flight
 
 
 @pytest.fixture
-def flying_quad(tmp_path):
-    """Daemon (quad_x, ArduPilot link), fake ArduCopter serving GCS commands, and the client."""
-    params = read_parm((PROJECT / "ardupilot_params" / "quad_x.parm").read_text())
-    with SimDaemon("quad_x", autopilot="ardupilot", instance=INSTANCE, log_dir=tmp_path) as sim:
-        gcs = FakeCopterGcs(GCS_PORT, vehicle_type=2)
-        copter = FakeArduPilot(params, ("127.0.0.1", 9002 + 10 * INSTANCE), frame_rate_hz=400)
-        stop = threading.Event()
-        server = threading.Thread(target=copter.serve, args=(gcs,), kwargs={"stop": stop}, daemon=True)
-        server.start()
-        ap = AutopilotClient(f"udpin:127.0.0.1:{GCS_PORT}", timeout_s=30, log=lambda s: None)
+def flying_quad(sim_daemon, fake_arducopter):
+    """Daemon (quad_x, ArduPilot link), the fake ArduCopter process serving GCS commands, and the
+    client; on an instance of their own (sitl/instances.py), so they run beside other tests."""
+    with sim_daemon("quad_x", autopilot="ardupilot") as sim, fake_arducopter("quad_x") as copter:
+        ap = AutopilotClient(copter.gcs_url, timeout_s=30, log=lambda s: None)
         try:
             yield sim, ap
         finally:
-            stop.set()
-            server.join(10)
             ap.close()
-            gcs.close()
-            copter.close()
 
 
 def test_the_standard_flight_through_the_client_api(flying_quad):

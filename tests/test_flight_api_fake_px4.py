@@ -17,25 +17,24 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavlink_bridge.autopilot_client import AutopilotClient  # noqa: E402
 from mavlink_bridge.fake_px4_gcs import FakePx4Gcs, custom_mode  # noqa: E402
-from sitl.flight_test import FakePx4Process, SimDaemon, fly_standard_flight  # noqa: E402
+from sitl.flight_test import fly_standard_flight  # noqa: E402
 from sitl.reference_controller import VehicleState  # noqa: E402
 from sitl.sensors import Home, MapProjection  # noqa: E402
 
 MAV = mavutil.mavlink
-INSTANCE = 26                         # TCP 4586, sysid 27, GCS link from 18596, monitoring 15626
-GCS_PORT = 14550 + 10 * INSTANCE      # not 14550, where a QGroundControl or a real PX4 may be
 ALTITUDE_M, SIDE_M = 5.0, 6.0
 
 
-def test_the_standard_flight_through_the_client_api_against_the_fake_px4(tmp_path):
+def test_the_standard_flight_through_the_client_api_against_the_fake_px4(sim_daemon, fake_px4):
+    """On an instance the fixtures reserve (TCP 4560+N, sysid 1+N, GCS link from 18570+N to 14540+N,
+    monitoring 15600+N), so it runs beside other tests (CI also runs it with -n 2)."""
     started = time.monotonic()
-    with SimDaemon("quad_x", autopilot="px4", instance=INSTANCE, log_dir=tmp_path / "run",
-                   extra_args=["--speed", "4"]) as sim, \
-            FakePx4Process("quad_x", instance=INSTANCE, gcs_port=GCS_PORT, workdir=tmp_path / "px4") as px4:
+    with sim_daemon("quad_x", autopilot="px4", extra_args=["--speed", "4"]) as sim, fake_px4("quad_x") as px4:
         monitor = sim.monitor()
         ap = AutopilotClient(px4.gcs_url, timeout_s=30, log=lambda s: None)
         try:
-            assert ap.is_px4 and ap.system == 1 + INSTANCE and ap.vehicle_type == MAV.MAV_TYPE_QUADROTOR
+            assert sim.instance == px4.instance
+            assert ap.is_px4 and ap.system == 1 + px4.instance and ap.vehicle_type == MAV.MAV_TYPE_QUADROTOR
             rest = np.array(monitor.position())
             report = fly_standard_flight(ap, monitor, altitude_m=ALTITUDE_M, hold_s=2.0, side_m=SIDE_M,
                                          log=lambda s: None)
