@@ -327,6 +327,14 @@ def add_params(sub) -> None:
     p.set_defaults(func=cmd_params)
 
 
+# --- sitl campaign (many flights on a Dask cluster, sitl/campaign.py) --------------------------------
+def add_campaign(sub) -> None:
+    from .campaign import add_campaign_arguments, campaign_command
+    p = sub.add_parser("campaign", help="flight-test campaign: grids / Monte Carlo of flights on Dask workers")
+    add_campaign_arguments(p)
+    p.set_defaults(func=campaign_command)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -337,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
         add(sub)
     for add in (add_plot, add_params):
         add(sub)
+    add_campaign(sub)
     return parser
 
 

@@ -147,6 +147,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fidelity", default=None, help="override the airframe's propulsion fidelity")
     p.add_argument("--px4-battery-port", type=int, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
+    p.add_argument("--lockstep-timeout", type=float, default=0.05, metavar="S",
+                   help="PX4 lockstep: wall seconds to wait for the answer to a HIL_SENSOR before stepping on the "
+                        "previous controls (default 0.05; a stand-in that always answers can wait longer, and a "
+                        "loaded machine then cannot change the flight)")
     p.add_argument("--sensor-seed", type=int, default=0, metavar="N",
                    help="seed of the PX4 link's sensor noise (sitl/sensors.py; default 0)")
     from sitl.monitoring import add_monitoring_arguments
@@ -167,7 +171,8 @@ def run_command(args: argparse.Namespace) -> int:
         plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
         plant.warm_up()
         kw = {"home": home, "battery_port": args.px4_battery_port,
-              "sensor_config": SensorConfig(seed=args.sensor_seed)} if args.autopilot == "px4" else {}
+              "sensor_config": SensorConfig(seed=args.sensor_seed),
+              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
         from sitl.monitoring import attach_monitoring
         try:

@@ -42,10 +42,11 @@ PROJECT = Path(__file__).resolve().parent.parent
 ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0, 0.0)
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the thread that started it goes (Linux prctl
-    PR_SET_PDEATHSIG), so a killed test or campaign worker leaves no daemon or autopilot behind."""
-    _PRCTL(1, signal.SIGTERM)
+def die_with_parent() -> None:
+    """In the child before exec (preexec_fn): SIGTERM when the thread that started it goes (Linux
+    prctl PR_SET_PDEATHSIG), so a killed test or campaign worker leaves no daemon or autopilot behind."""
+    if _PRCTL is not None:
+        _PRCTL(1, signal.SIGTERM)
 
 
 try:
@@ -63,7 +64,7 @@ class _Process:
         self._log = open(log_path, "w") if log_path else None
         self.proc = subprocess.Popen(self.argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                     preexec_fn=_die_with_parent if _PRCTL else None)
+                                     preexec_fn=die_with_parent)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -121,6 +122,15 @@ class _Managed:
     @property
     def output(self) -> list[str]:
         return list(self._process.lines) if getattr(self, "_process", None) else []
+
+    def wait(self, timeout_s: float) -> int:
+        """Its exit code once it has ended by itself (a scripted flight); TimeoutError after timeout_s."""
+        try:
+            code = self._process.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            raise TimeoutError(f"{self._process.argv[0]} still running after {timeout_s} s") from None
+        self._process._reader.join(2)
+        return code
 
 
 class SimDaemon(_Managed):
