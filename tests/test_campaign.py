@@ -188,8 +188,8 @@ def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth
     assert len(set(a.values())) == 8
     # --resume: the runs already done are skipped, the missing ones flown again, identically
     lines = (tmp_path / "local" / "results.jsonl").read_text().splitlines()
-    (tmp_path / "local" / "results.jsonl").write_text("\n".join(lines[:6]) + "\n")
-    flown = {r["run_id"] for r in map(json.loads, lines[6:])}
+    (tmp_path / "local" / "results.jsonl").write_text("\n".join(lines[:7]) + "\n")
+    flown = {r["run_id"] for r in map(json.loads, lines[7:])}
     before = {k: (tmp_path / "local" / "runs" / k / "attempt-1" / "truth.csv").stat().st_mtime_ns for k in a}
     again = run_campaign(campaign, tmp_path / "local", workers=2, resume=True, progress=False, log=lambda s: None)
     assert len(again) == 8
@@ -206,7 +206,7 @@ FLAKY = """
 name = "flaky"
 seed = 3
 airframes = ["quad_x"]
-timeout_s = 70
+timeout_s = 45
 
 [autopilot]
 kind = "fake_arducopter"
