@@ -319,7 +319,7 @@ def truth_metrics(d: dict[str, np.ndarray], flight: dict) -> dict[str, float]:
     t = d["time_s"]
     pos = np.column_stack([d["north_m"], d["east_m"], d["down_m"]])
     pos = pos - pos[0]
-    alt, hold_s, side = float(flight.get("altitude_m", 0)), float(flight.get("hold_s", 0)), float(flight.get("side_m", 0))
+    alt, hold_s, side = (float(flight.get(k, 0)) for k in ("altitude_m", "hold_s", "side_m"))
     m = {"sim_time_s": float(t[-1]), "landing_error_m": float(np.hypot(*pos[-1, :2]))}
     qx, qy = d["qx"], d["qy"]
     m["max_tilt_deg"] = float(np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1))).max())
@@ -547,7 +547,8 @@ def _done_runs(out: Path, campaign: Campaign) -> dict[str, dict]:
 
 
 def run_campaign(campaign: Campaign, out: Path, *, workers: int | None = None, scheduler: str | None = None,
-                 resume: bool = False, shared_logs: bool = False, progress: bool = True, log=print) -> list[dict]:
+                 resume: bool = False, shared_logs: bool = False, progress: bool = True, report: bool = True,
+                 log=print) -> list[dict]:
     """Every run of the campaign not yet in out/results.jsonl; returns all rows (old and new)."""
     out.mkdir(parents=True, exist_ok=True)
     done = _done_runs(out, campaign) if resume else {}
@@ -561,7 +562,7 @@ def run_campaign(campaign: Campaign, out: Path, *, workers: int | None = None, s
         f"results in {out}")
     rows = dict(done)
     if not todo:
-        return _finish(campaign, out, rows, log)
+        return _finish(campaign, out, rows, log, report)
     client, cluster = _client(workers, scheduler)
     from distributed import as_completed
     from tqdm import tqdm
@@ -572,8 +573,8 @@ def run_campaign(campaign: Campaign, out: Path, *, workers: int | None = None, s
     failed = 0
 
     def submit(run: RunSpec):
-        return client.submit(execute_run, asdict(run), log_root, key=f"run-{run.run_id}-{run.attempt}-{campaign.digest[:8]}",
-                             pure=False, retries=0)
+        key = f"run-{run.run_id}-{run.attempt}-{campaign.digest[:8]}"
+        return client.submit(execute_run, asdict(run), log_root, key=key, pure=False, retries=0)
 
     futures = as_completed([submit(r) for r in todo])
     running = set(r.run_id for r in todo)
@@ -612,7 +613,7 @@ def run_campaign(campaign: Campaign, out: Path, *, workers: int | None = None, s
         client.close()
         if cluster is not None:
             cluster.close()
-    return _finish(campaign, out, rows, log)
+    return _finish(campaign, out, rows, log, report)
 
 
 def _row(run: RunSpec, row: dict, earlier_errors: list[str]) -> dict:
@@ -625,7 +626,7 @@ def _row(run: RunSpec, row: dict, earlier_errors: list[str]) -> dict:
     return out
 
 
-def _finish(campaign: Campaign, out: Path, rows: dict, log) -> list[dict]:
+def _finish(campaign: Campaign, out: Path, rows: dict, log, report: bool = True) -> list[dict]:
     ordered = [rows[r.run_id] for r in campaign.runs if r.run_id in rows]
     with open(out / RESULTS_CSV, "w", newline="") as f:
         w = csv.writer(f)
@@ -634,6 +635,8 @@ def _finish(campaign: Campaign, out: Path, rows: dict, log) -> list[dict]:
             axes = {"airframe": row["airframe"], **row["axes"]}
             w.writerow([row.get(c, "") for c in COLUMNS] + [axes.get(a, "") for a in campaign.axes])
     log(summary(ordered))
+    if not report:
+        return ordered
     try:
         figures = write_report(ordered, campaign.axes, out)
         log(f"report: {len(figures)} figures in {out / 'report'}")

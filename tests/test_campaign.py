@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -73,22 +74,20 @@ def test_same_file_and_seed_give_the_same_runs_and_another_seed_others(tmp_path)
     assert 0.85 < min(scales) and max(scales) < 1.15 and np.std(scales) > 0.005
 
 
-@pytest.mark.parametrize("change, message", [
-    ('SIM_WIND_SPD = [0.0, 2.0]', "SIM_WIND_SPD = [0.0, 99.0]", ),
+@pytest.mark.parametrize("change, bad", [
+    ('SIM_WIND_SPD = [0.0, 2.0]', "SIM_WIND_SPD = [0.0, 99.0]"),
     ('kind = "fake_px4"', 'kind = "betaflight"'),
     ('"body.mass_kg" = {uniform = [1.4, 1.6]}', '"body.mass_kilograms" = {uniform = [1.4, 1.6]}'),
     ('"body.mass_kg" = {uniform = [1.4, 1.6]}', '"body.mass_kg" = {uniform = [-2, -1]}'),
     ('SIM_TURB_W20 = {uniform = [0, 4]}', 'SIM_TURB_W20 = {gauss = [0, 4]}'),
     ('SIM_TURB_W20 = {uniform = [0, 4]}', 'SIM_NO_SUCH = {uniform = [0, 4]}'),
 ])
-def test_a_bad_campaign_file_names_the_key_and_what_was_expected(tmp_path, change, message):
-    path = write(tmp_path, CAMPAIGN.replace(*((change, message) if message.count("=") else (change, message))))
+def test_a_bad_campaign_file_names_the_key_and_what_was_expected(tmp_path, change, bad):
+    path = write(tmp_path, CAMPAIGN.replace(change, bad))
     with pytest.raises(CampaignError) as e:
         load_campaign(path)
     text = str(e.value)
-    assert str(path) in text
-    key = message.split("=")[0].strip().strip('"')
-    assert key in text or "autopilot.kind" in text, text
+    assert str(path) in text and bad.split("=")[0].strip().strip('"') in text, text
 
 
 def test_metrics_of_a_known_trajectory():
@@ -110,7 +109,8 @@ def test_metrics_of_a_known_trajectory():
     h[t >= 15] = np.clip(2 - (t[t >= 15] - 15), 0, 2)
     zero = np.zeros_like(t)
     d = {"time_s": t, "north_m": n, "east_m": e, "down_m": -h - 0.15, "vn_m_s": np.gradient(n, t),
-         "ve_m_s": np.gradient(e, t), "vd_m_s": -np.gradient(h, t), "qx": np.full_like(t, np.sin(np.radians(10) / 2)), "qy": zero,
+         "ve_m_s": np.gradient(e, t), "vd_m_s": -np.gradient(h, t),
+         "qx": np.full_like(t, np.sin(np.radians(10) / 2)), "qy": zero,
          "battery_v": np.full_like(t, 12.0), "battery_a": np.full_like(t, 10.0)}
     m = truth_metrics(d, {"altitude_m": 2.0, "hold_s": 1.0, "side_m": 4.0})
     assert m["hold_error_m"] == pytest.approx(0.3, abs=1e-9)
@@ -236,3 +236,49 @@ def test_a_run_that_hangs_or_crashes_is_recorded_with_its_logs_and_retried_once(
             folder = tmp_path / "out" / "runs" / r["run_id"] / f"attempt-{attempt}"
             assert (folder / "autopilot" / "fake_arducopter.log").exists(), folder
             assert (folder / "run.log").exists()
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if text in cmdline and proc.name != str(os.getpid()):
+            found.append(cmdline)
+    return found
+
+
+def test_ctrl_c_stops_the_campaign_and_every_flight_it_started(tmp_path):
+    """SIGINT to the campaign's process group (what a terminal's Ctrl-C does) while two flights are
+    airborne on a LocalCluster: exit 130, and no daemon or autopilot of it is left running."""
+    flights = Path(__file__).parent / "campaign_flights" / "flights.py"
+    text = FLAKY.replace("{flights}:by_index", f"{flights}:hang").replace("[0.0, 1.0, 2.0]", "[0.0, 1.0]")
+    path = write(tmp_path, text.replace("timeout_s = 45", "timeout_s = 600"))
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "campaign", str(path), "--workers", "2", "--out", str(out),
+                          "--shared-logs", "--no-progress"], env=env, start_new_session=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 240
+        while time.monotonic() < end:
+            logs = list(out.glob("runs/*/attempt-1/autopilot/fake_arducopter.log"))
+            if len(logs) == 2 and all("fake ArduCopter" in f.read_text() for f in logs):
+                break
+            time.sleep(0.5)
+        assert len(_processes_mentioning(str(out))) >= 2          # the two daemons (their --log-dir)
+        time.sleep(2.0)
+        os.killpg(p.pid, signal.SIGINT)
+        output, _ = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, output
+    assert "interrupted: 2 runs not finished" in output
+    end = time.monotonic() + 20
+    while _processes_mentioning(str(out)) and time.monotonic() < end:
+        time.sleep(0.5)
+    assert not _processes_mentioning(str(out))
+    assert (out / "results.jsonl").exists() is False or not (out / "results.jsonl").read_text().strip()

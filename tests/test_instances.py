@@ -53,7 +53,8 @@ def test_a_port_bound_outside_the_scheme_is_skipped():
     first = reserve("ardupilot")
     n = first.instance
     first.release()
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as tcp, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as tcp, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
         tcp.bind(("127.0.0.1", 5760 + 10 * n))
         tcp.listen()
         with reserve("ardupilot") as r:

@@ -4,10 +4,10 @@ what one run and one Dask task cost (the figures of docs/campaign.md "At scale")
     PYTHONPATH=. python3 tools/bench_campaign.py [--runs 8] [--workers 1,2] [--json]
 
 Each configuration flies the same campaign (fake PX4, quad_x, the standard flight at 1.5 m, hold
-0.5 s, a 1 m square, --fast) on a fresh LocalCluster; the wall time of the whole campaign, from the
-client's first submit to its last result, is what counts. Then: the scheduler's own cost per task
-(no-op tasks through the same LocalCluster), and per run the start-up of the daemon and of the
-autopilot (the lines they print when ready) and the size of its logs.
+0.5 s, a 1 m square, --fast) on a fresh LocalCluster started beforehand; the wall time from the
+client's connecting and first submit to its last result (no report figures) is what counts.
+Then: the scheduler's own cost per task (no-op tasks through a LocalCluster of 2), the start-up of
+the daemon and of the fake PX4 (to the lines they print when ready), and the size of a run's logs.
 """
 from __future__ import annotations
 
@@ -44,11 +44,16 @@ def noop(x):
     return x
 
 
+def local_cluster(workers: int):
+    from distributed import LocalCluster
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                        host="127.0.0.1", silence_logs=40)
+
+
 def scheduler_cost(n_tasks: int = 2000) -> float:
     """Seconds of client + scheduler + worker round trip per no-op task, 2 workers, pipelined."""
-    from distributed import Client, LocalCluster
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                      host="127.0.0.1", silence_logs=40) as cluster, Client(cluster) as client:
+    from distributed import Client
+    with local_cluster(2) as cluster, Client(cluster) as client:
         client.gather(client.map(noop, range(50)))
         start = time.perf_counter()
         client.gather(client.map(noop, range(n_tasks), pure=False))
@@ -56,8 +61,7 @@ def scheduler_cost(n_tasks: int = 2000) -> float:
 
 
 def run_phases(out: Path) -> dict:
-    """Start-up of daemon and autopilot per run, from their logs' first lines (wall clock of the run
-    process is not logged per line, so: the run's wall time against its sim time instead)."""
+    """Medians over the runs of a campaign folder: wall time, sim time and bytes of logs per run."""
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     logs = [sum(f.stat().st_size for f in (out / r["log_dir"]).rglob("*") if f.is_file()) for r in rows]
     return {"wall_s_per_run": statistics.median(r["wall_time_s"] for r in rows),
@@ -92,9 +96,11 @@ def main() -> int:
         campaign = load_campaign(path)
         for n in (int(w) for w in a.workers.split(",")):
             out = Path(tmp) / f"w{n}"
-            start = time.perf_counter()
-            rows = run_campaign(campaign, out, workers=n, progress=False, log=lambda s: None)
-            wall = time.perf_counter() - start
+            with local_cluster(n) as cluster:
+                start = time.perf_counter()
+                rows = run_campaign(campaign, out, scheduler=cluster.scheduler_address, progress=False, report=False,
+                                    log=lambda s: None)
+                wall = time.perf_counter() - start
             passed = sum(r["outcome"] == "passed" for r in rows)
             figures["campaigns"].append({"workers": n, "wall_s": wall, "passed": passed, **run_phases(out)})
         base = figures["campaigns"][0]["wall_s"]

@@ -19,3 +19,9 @@ def by_index(ap, monitor, run) -> dict:
     ap.land()
     assert top > 1.0, f"climbed to {top:.2f} m only"
     return {"flight.top_m": top}
+
+
+def hang(ap, monitor, run) -> dict:
+    """Never returns: what Ctrl-C has to stop."""
+    time.sleep(3600)
+    return {}
