@@ -164,7 +164,8 @@ def dask_cluster(tmp_path_factory):
 def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth_bit_for_bit(tmp_path, dask_cluster):
     campaign = load_campaign(write(tmp_path, CAMPAIGN))
     local = run_campaign(campaign, tmp_path / "local", workers=2, progress=False, log=lambda s: None)
-    remote = run_campaign(campaign, tmp_path / "tcp", scheduler=dask_cluster, progress=False, log=lambda s: None)
+    remote = run_campaign(campaign, tmp_path / "tcp", scheduler=dask_cluster, progress=False, report=False,
+                          log=lambda s: None)
     for rows, out in ((local, tmp_path / "local"), (remote, tmp_path / "tcp")):
         assert len(rows) == 8 and [r["run_id"] for r in rows] == [r.run_id for r in campaign.runs]
         assert all(r["outcome"] == "passed" for r in rows), [(r["run_id"], r["reason"]) for r in rows]
@@ -175,12 +176,11 @@ def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth
         table = (out / "results.csv").read_text().splitlines()
         assert len(table) == 9 and table[0].startswith("run_id,airframe,seed,outcome")
         assert len((out / "results.jsonl").read_text().splitlines()) == 8
-        assert (out / "report" / "distributions.png").stat().st_size > 10_000
-        assert (out / "report" / "vs_SIM_TURB_W20.png").exists()
-        assert list((out / "report").glob("worst-*/trajectory.png"))
         assert all((out / "runs" / r["run_id"] / "attempt-1" / "autopilot" / "fake_px4.log").exists() for r in rows)
-    # two workers of each kind flew runs
-    assert len({r["host"] for r in remote}) >= 1
+    # the report (the local campaign's; figures take time, so only once)
+    assert (tmp_path / "local" / "report" / "distributions.png").stat().st_size > 10_000
+    assert (tmp_path / "local" / "report" / "vs_SIM_TURB_W20.png").exists()
+    assert list((tmp_path / "local" / "report").glob("worst-*/trajectory.png"))
     # reproducible: same file and seed, other cluster, other instances and workers: the same truth
     a, b = _truths(tmp_path / "local"), _truths(tmp_path / "tcp")
     assert len(a) == 8 and a == b
@@ -191,7 +191,8 @@ def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth
     (tmp_path / "local" / "results.jsonl").write_text("\n".join(lines[:7]) + "\n")
     flown = {r["run_id"] for r in map(json.loads, lines[7:])}
     before = {k: (tmp_path / "local" / "runs" / k / "attempt-1" / "truth.csv").stat().st_mtime_ns for k in a}
-    again = run_campaign(campaign, tmp_path / "local", workers=2, resume=True, progress=False, log=lambda s: None)
+    again = run_campaign(campaign, tmp_path / "local", workers=2, resume=True, progress=False, report=False,
+                         log=lambda s: None)
     assert len(again) == 8
     after = {k: (tmp_path / "local" / "runs" / k / "attempt-1" / "truth.csv").stat().st_mtime_ns for k in a}
     assert {k for k in a if after[k] != before[k]} == flown
