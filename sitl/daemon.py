@@ -172,6 +172,13 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="override the airframe's propulsion fidelity")
     p.add_argument("--px4-battery-port", type=options.port, default=None, metavar="PORT",
                    help="also send the plant's battery as BATTERY_STATUS to PX4's MAVLink UDP PORT (docs/px4.md)")
+    p.add_argument("--lockstep-timeout", type=options.ranged_float(0.001, 60.0, "a time-out (s)"), default=0.05,
+                   metavar="S",
+                   help="PX4 lockstep: wall seconds to wait for the answer to a HIL_SENSOR before stepping on the "
+                        "previous controls (default 0.05; a stand-in that always answers can wait longer, and a "
+                        "loaded machine then cannot change the flight)")
+    p.add_argument("--sensor-seed", type=options.ranged_int(0, 2**32 - 1, "a seed"), default=0, metavar="N",
+                   help="seed of the PX4 link's sensor noise (sitl/sensors.py; default 0)")
     from sitl.monitoring import add_monitoring_arguments
     add_monitoring_arguments(p)
 
@@ -214,7 +221,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
     from sitl.plant import Plant
-    from sitl.sensors import Home
+    from sitl.sensors import Home, SensorConfig
 
     try:
         try:
@@ -224,7 +231,9 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
             home = Home.from_env()
             plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
             plant.warm_up()
-            kw = {"home": home, "battery_port": args.px4_battery_port} if args.autopilot == "px4" else {}
+            kw = {"home": home, "battery_port": args.px4_battery_port,
+                  "sensor_config": SensorConfig(seed=args.sensor_seed),
+                  "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
             link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
             from sitl.monitoring import attach_monitoring
             try:
