@@ -1,9 +1,11 @@
 """`sitl bench`: how fast the plant steps, per airframe and fidelity level.
 
-The figure is the compiled step loop (kernel.plant_step called back to back from compiled code, as
+The figure is the compiled step loop (kernel.PLANT_STEPS[level] called back to back from compiled code, as
 the daemon's hot path runs it) at a 250 Hz mechanical step, holding the hover commands in the air;
 ``python_steps_per_s`` adds the Python-level Plant.step around it (argument checks, the copy kept
-for a refused step). Real-time factor = steps/s / 250.
+for a refused step). Real-time factor = steps/s / 250; ``cpu_real_time_factor`` counts the CPU time
+the loop's thread got instead of the wall clock (on a busy machine the wall figure drops with the
+share of a core the benchmark gets, the CPU figure does not).
 """
 from __future__ import annotations
 
@@ -23,15 +25,22 @@ STEP_RATE_HZ = 1e6 / STEP_US
 
 
 @njit(cache=True)
-def run_steps(n_steps, x, drive_state, battery_state, rotor_cmd, servo_cmd, wind, dt, n_sub, level, home_alt,
-              body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
-              drive_params, battery_params, table, load_coef, prop_out, accel, thrusts, torques, diag):
+def run_steps(level, n_steps, state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out, scratch):
+    """n_steps of kernel.PLANT_STEPS[level] back to back (compiling this compiles every level)."""
     ok = True
     for _ in range(n_steps):
-        ok = kernel.plant_step(x, drive_state, battery_state, rotor_cmd, servo_cmd, wind, dt, n_sub, level,
-                               home_alt, body, rotors, servos, gear_points, gear_params, prop_scalars, prop_rpm,
-                               prop_adv, prop_ct, prop_cp, drive_params, battery_params, table, load_coef, prop_out,
-                               accel, thrusts, torques, diag) and ok
+        if level == propulsion.MECHANICAL:
+            ok = kernel.step_mechanical(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
+                                        scratch) and ok
+        elif level == propulsion.FIRST_ORDER:
+            ok = kernel.step_first_order(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
+                                         scratch) and ok
+        elif level == propulsion.AVERAGED:
+            ok = kernel.step_averaged(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
+                                      scratch) and ok
+        else:
+            ok = kernel.step_switching(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
+                                       scratch) and ok
     return ok
 
 
@@ -48,17 +57,17 @@ def _hover_plant(airframe, fidelity):
 def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
     plant, cmd, rotor_cmd = _hover_plant(airframe, fidelity)
     servo = cmd.servo_angle_rad if plant.n_servos else np.zeros(1)
-    args = lambda: (plant.x, plant.drive_state, plant.battery_state, rotor_cmd, servo, plant.wind_ned,  # noqa: E731
-                    STEP_US * 1e-6, 1, propulsion.LEVELS[fidelity], plant.home_altitude_m, *plant.params.args(),
-                    plant.propulsion.drive_params, plant.propulsion.battery_params, plant.propulsion.table,
-                    plant._load_coef, plant._prop_out, plant._accel, plant._thrusts, plant._torques, plant._diag)
-    run_steps(10, *args())
+    level = propulsion.LEVELS[fidelity]
+    state = kernel.PlantState(plant.x, plant.drive_state, plant.battery_state, plant._load_coef)
+    args = (state, rotor_cmd, servo, plant.wind_ned, STEP_US * 1e-6, 1, plant.home_altitude_m, plant.params,
+            plant._chain, plant._outputs, plant._scratch)
+    run_steps(level, 10, *args)
     n, elapsed = 100, 0.0
     while elapsed < seconds:
         n *= 2
-        t0 = time.perf_counter()
-        run_steps(n, *args())
-        elapsed = time.perf_counter() - t0
+        t0, cpu0 = time.perf_counter(), time.thread_time()
+        run_steps(level, n, *args)
+        elapsed, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
     steps_per_s = n / elapsed
     plant.step(cmd, STEP_US)        # compile the Python-level entry before timing it
     m, t0 = max(200, n // 20), time.perf_counter()
@@ -67,6 +76,7 @@ def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
     py_rate = m / (time.perf_counter() - t0)
     return {"airframe": airframe.name, "fidelity": fidelity, "steps_per_s": round(steps_per_s),
             "real_time_factor": round(steps_per_s / STEP_RATE_HZ, 1), "python_steps_per_s": round(py_rate),
+            "cpu_real_time_factor": round(n / max(cpu, 1e-9) / STEP_RATE_HZ, 1),
             "step_us": STEP_US}
 
 

@@ -106,11 +106,12 @@ def cmd_bench(args) -> int:
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"{'airframe':16s} {'fidelity':12s} {'steps/s':>10s} {'x real time':>12s} {'python steps/s':>15s}")
+    print(f"{'airframe':16s} {'fidelity':12s} {'steps/s':>10s} {'x real time':>12s} {'python steps/s':>15s}"
+          f" {'x real time per cpu s':>22s}")
     for r in rows:
         if "link" not in r:
             print(f"{r['airframe']:16s} {r['fidelity']:12s} {r['steps_per_s']:10d} {r['real_time_factor']:12.1f}"
-                  f" {r['python_steps_per_s']:15d}")
+                  f" {r['python_steps_per_s']:15d} {r['cpu_real_time_factor']:22.1f}")
     print("\nPX4 lockstep against the fake PX4 in --fast mode (median of 3 runs; the daemon's own CPU time per step,"
           "\nexcluding the plant; the socket floor is a bare TCP ping-pong of the same frames, same placement):")
     print(f"{'airframe':16s} {'placement':14s} {'daemon us/step':>15s} {'socket floor us':>16s} "
@@ -342,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .compile_notice import announce_compiles
+    announce_compiles()          # a cold numba cache compiles for tens of seconds: say what, as it happens
     try:
         return args.func(args)
     except AirframeError as e:

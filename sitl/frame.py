@@ -64,7 +64,7 @@ def allocation_matrix(airframe) -> np.ndarray:
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def thrust_axis(rotor, servo_state, servos, out_axis, out_axis_rate):
     """Thrust axis a_i of a rotor and its rate, turned by its tilt servo (Rodrigues' formula)."""
     ax, ay, az = rotor[R_AXIS], rotor[R_AXIS + 1], rotor[R_AXIS + 2]
@@ -88,7 +88,33 @@ def thrust_axis(rotor, servo_state, servos, out_axis, out_axis_rate):
     out_axis_rate[2] = gdot * (ex * out_axis[1] - ey * out_axis[0])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def rotor_thrust_torque(row, v_air_body, omega, rho, w, servo_state, servos, prop_scalars, prop_rpm, prop_adv,
+                        prop_ct, prop_cp, axis, axis_rate):
+    """Thrust T (N, times the rotor's R_THRUST_SCALE) and shaft torque M_S (N m) of one rotor at speed w;
+    its thrust axis and the axis's rate are left in axis, axis_rate."""
+    thrust_axis(row, servo_state, servos, axis, axis_rate)
+    px, py, pz = row[R_POS], row[R_POS + 1], row[R_POS + 2]
+    # air velocity at the hub: body air velocity plus omega x r
+    ux = v_air_body[0] + omega[1] * pz - omega[2] * py
+    uy = v_air_body[1] + omega[2] * px - omega[0] * pz
+    uz = v_air_body[2] + omega[0] * py - omega[1] * px
+    v_axial = ux * axis[0] + uy * axis[1] + uz * axis[2]
+    t, q = thrust_torque(w, v_axial, rho, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp)
+    return t * row[R_THRUST_SCALE], q
+
+
+@njit(cache=True, error_model="numpy")
+def rotor_thrusts(v_air_body, omega, rho, rotor_speed, servo_state, rotors, servos, prop_scalars, prop_rpm, prop_adv,
+                  prop_ct, prop_cp, thrusts, torques, axis, axis_rate):
+    """thrusts[i] (N) and torques[i] (shaft torque M_S, N m) of every rotor, as rotor_wrench finds them."""
+    for i in range(rotors.shape[0]):
+        thrusts[i], torques[i] = rotor_thrust_torque(rotors[i], v_air_body, omega, rho, rotor_speed[i], servo_state,
+                                                     servos, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
+                                                     axis, axis_rate)
+
+
+@njit(cache=True, error_model="numpy")
 def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, servo_accel,
                  rotors, servos, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
                  force, moment, thrusts, torques, axis, axis_rate):
@@ -110,18 +136,12 @@ def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, 
         dz += inertia * gddot * servos[k, S_AXIS + 2]
     for i in range(rotors.shape[0]):
         row = rotors[i]
-        thrust_axis(row, servo_state, servos, axis, axis_rate)
-        px, py, pz = row[R_POS], row[R_POS + 1], row[R_POS + 2]
-        # air velocity at the hub: body air velocity plus omega x r
-        ux = v_air_body[0] + omega[1] * pz - omega[2] * py
-        uy = v_air_body[1] + omega[2] * px - omega[0] * pz
-        uz = v_air_body[2] + omega[0] * py - omega[1] * px
-        v_axial = ux * axis[0] + uy * axis[1] + uz * axis[2]
         w = rotor_speed[i]
-        t, q = thrust_torque(w, v_axial, rho, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp)
-        t *= row[R_THRUST_SCALE]
+        t, q = rotor_thrust_torque(row, v_air_body, omega, rho, w, servo_state, servos, prop_scalars, prop_rpm,
+                                   prop_adv, prop_ct, prop_cp, axis, axis_rate)
         thrusts[i] = t
         torques[i] = q
+        px, py, pz = row[R_POS], row[R_POS + 1], row[R_POS + 2]
         fx, fy, fz = t * axis[0], t * axis[1], t * axis[2]
         force[0] += fx
         force[1] += fy
@@ -144,7 +164,7 @@ def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, 
     moment[2] += -dz - (omega[0] * hy - omega[1] * hx)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def add_body_drag(v_air_body, drag_coef, force):
     """Seed 2 eq. 1.19-1.20, f = -C_d v |v| per body axis: it opposes the velocity whatever its sign
     (the printed -C_d v^2 would push a vehicle flying backwards further back)."""

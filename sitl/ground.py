@@ -26,26 +26,43 @@ def build_gear_params(airframe) -> tuple[np.ndarray, np.ndarray]:
     return points, params
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def _foot(j, pos_ned, vel_ned, dcm, omega, points, params):
+    """Normal force of contact point j (<= 0: not in contact) and its velocity (NED)."""
+    cx, cy, cz = points[j, 0], points[j, 1], points[j, 2]
+    depth = pos_ned[2] + dcm[2, 0] * cx + dcm[2, 1] * cy + dcm[2, 2] * cz
+    if depth <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    # foot velocity in body: omega x c, then to NED
+    ux = omega[1] * cz - omega[2] * cy
+    uy = omega[2] * cx - omega[0] * cz
+    uz = omega[0] * cy - omega[1] * cx
+    vx = vel_ned[0] + dcm[0, 0] * ux + dcm[0, 1] * uy + dcm[0, 2] * uz
+    vy = vel_ned[1] + dcm[1, 0] * ux + dcm[1, 1] * uy + dcm[1, 2] * uz
+    vz = vel_ned[2] + dcm[2, 0] * ux + dcm[2, 1] * uy + dcm[2, 2] * uz
+    return params[G_STIFFNESS] * depth + params[G_DAMPING] * vz, vx, vy, vz
+
+
+@njit(cache=True, error_model="numpy")
+def contact_count(pos_ned, vel_ned, dcm, omega, points, params):
+    """The number of feet in contact (what add_contact_wrench returns), without their forces."""
+    n_contact = 0
+    for j in range(points.shape[0]):
+        if _foot(j, pos_ned, vel_ned, dcm, omega, points, params)[0] > 0.0:
+            n_contact += 1
+    return n_contact
+
+
+@njit(cache=True, error_model="numpy")
 def add_contact_wrench(pos_ned, vel_ned, dcm, omega, points, params, force_ned, moment_body):
     """Add the ground forces (NED) and their moments about the CoG (body) of every foot; returns
     the number of feet in contact."""
     n_contact = 0
     for j in range(points.shape[0]):
-        cx, cy, cz = points[j, 0], points[j, 1], points[j, 2]
-        depth = pos_ned[2] + dcm[2, 0] * cx + dcm[2, 1] * cy + dcm[2, 2] * cz
-        if depth <= 0.0:
-            continue
-        # foot velocity in body: omega x c, then to NED
-        ux = omega[1] * cz - omega[2] * cy
-        uy = omega[2] * cx - omega[0] * cz
-        uz = omega[0] * cy - omega[1] * cx
-        vx = vel_ned[0] + dcm[0, 0] * ux + dcm[0, 1] * uy + dcm[0, 2] * uz
-        vy = vel_ned[1] + dcm[1, 0] * ux + dcm[1, 1] * uy + dcm[1, 2] * uz
-        vz = vel_ned[2] + dcm[2, 0] * ux + dcm[2, 1] * uy + dcm[2, 2] * uz
-        normal = params[G_STIFFNESS] * depth + params[G_DAMPING] * vz
+        normal, vx, vy, vz = _foot(j, pos_ned, vel_ned, dcm, omega, points, params)
         if normal <= 0.0:
             continue
+        cx, cy, cz = points[j, 0], points[j, 1], points[j, 2]
         n_contact += 1
         slip = np.sqrt(vx * vx + vy * vy + params[G_SLIP_SPEED] ** 2)
         fx = -params[G_FRICTION] * normal * vx / slip

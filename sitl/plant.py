@@ -4,13 +4,13 @@
     plant.step(ActuatorCommands(throttle, servo_angles), dt_us=4000)
     truth = plant.truth()
 
-The update order lives in kernel.plant_step. The plant starts, and resets, at rest on flat ground
+The update order lives in kernel.py (kernel.PLANT_STEPS, one step per fidelity level). The plant starts, and resets, at rest on flat ground
 in the static equilibrium of its landing gear, so it stays put until the rotors lift it.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import fsolve
@@ -36,20 +36,19 @@ class PlantDiverged(RuntimeError):
     """The state became non-finite: the step is refused and the state before it kept."""
 
 
-@dataclass(frozen=True)
-class KernelParams:
-    """Everything the compiled kernel needs about one airframe, as flat arrays."""
+class KernelParams(NamedTuple):
+    """Everything the compiled kernel needs about one airframe, as flat arrays (a numba record)."""
 
-    body: np.ndarray
-    rotors: np.ndarray
-    servos: np.ndarray
-    gear_points: np.ndarray
-    gear_params: np.ndarray
-    prop_scalars: np.ndarray
-    prop_rpm: np.ndarray
-    prop_adv: np.ndarray
-    prop_ct: np.ndarray
-    prop_cp: np.ndarray
+    body: np.ndarray          # rigid_body.py B_* layout
+    rotors: np.ndarray        # [n_rotors, R_SIZE] (frame.py)
+    servos: np.ndarray        # [max(n_servos, 1), S_SIZE] (servo.py)
+    gear_points: np.ndarray   # contact points, body (ground.py)
+    gear_params: np.ndarray   # ground.py G_* layout
+    prop_scalars: np.ndarray  # propeller.py P_* layout
+    prop_rpm: np.ndarray      # propeller table rows (rpm)
+    prop_adv: np.ndarray      # propeller table columns (advance ratio)
+    prop_ct: np.ndarray       # C_T table
+    prop_cp: np.ndarray       # C_P table
 
     @classmethod
     def from_airframe(cls, airframe: Airframe) -> "KernelParams":
@@ -64,10 +63,6 @@ class KernelParams:
         p = build_propeller(airframe)
         return cls(body, build_rotor_params(airframe), build_servo_params(airframe), points, gear,
                    p.scalars, p.speed_rpm, p.advance_ratio, p.ct, p.cp)
-
-    def args(self) -> tuple:
-        return (self.body, self.rotors, self.servos, self.gear_points, self.gear_params, self.prop_scalars,
-                self.prop_rpm, self.prop_adv, self.prop_ct, self.prop_cp)
 
 
 def state_size(airframe: Airframe) -> int:
@@ -85,7 +80,7 @@ def evaluate_derivatives(params: KernelParams, x: np.ndarray, rotor_speed: np.nd
     kernel.derivatives(x, np.asarray(rotor_speed, float),
                        np.zeros(n) if rotor_accel is None else np.asarray(rotor_accel, float),
                        np.asarray(servo_cmd, float), np.asarray(wind_ned, float), float(home_altitude_m),
-                       *params.args(), dx, thrusts, torques, diag, np.empty(kernel.WORK_SIZE))
+                       params, dx, thrusts, torques, diag, np.empty(kernel.WORK_SIZE))
     return dx, thrusts, torques
 
 
@@ -133,9 +128,13 @@ class Plant:
         self._thrusts = np.zeros(self.n_rotors)
         self._torques = np.zeros(self.n_rotors)
         self._diag = np.zeros(kernel.D_SIZE)
+        self._outputs = kernel.StepOutputs(self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
+        self._scratch = kernel.Scratch.for_sizes(state_size(airframe), self.n_rotors)
+        self._chain = self.propulsion.chain
         self._servo_rate_limit = self.params.servos[:, S_RATE].copy()
         self._mechanical = self.fidelity == "mechanical"
         self._level = propulsion.LEVELS[self.fidelity]
+        self._step_kernel = kernel.PLANT_STEPS[self._level]     # compiles only this level's propulsion
         self._command_shapes = ((self.n_rotors,), (self.n_servos,))
         self._no_servo = np.zeros(1)          # the kernel's servo command when there are no servos
         self._dcm = np.empty((3, 3))
@@ -167,7 +166,7 @@ class Plant:
                                                                                       self.battery_state)
         self._load_coef = np.zeros(self.n_rotors)
         kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
-                                *self.params.args()[5:], self._load_coef)
+                                self.params, self._load_coef)
         self._refresh_outputs()
 
     def update_faults(self) -> None:
@@ -230,12 +229,9 @@ class Plant:
         n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
         saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
         try:
-            ok = kernel.plant_step(self.x, self.drive_state, self.battery_state, rotor_cmd,
-                                   servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
-                                   self._level, self.home_altitude_m, *self.params.args(),
-                                   self.propulsion.drive_params, self.propulsion.battery_params,
-                                   self.propulsion.table, self._load_coef, self._prop_out, self._accel, self._thrusts,
-                                   self._torques, self._diag)
+            ok = self._step_kernel(kernel.PlantState(self.x, self.drive_state, self.battery_state, self._load_coef),
+                                   rotor_cmd, servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
+                                   self.home_altitude_m, self.params, self._chain, self._outputs, self._scratch)
             why = ""
         except ValueError as e:          # advance_propulsion refused a sub-step: the state is half-advanced
             ok, why = False, f" ({e})"

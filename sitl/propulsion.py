@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -86,6 +87,14 @@ DESYNC_LEAD_RAD = math.pi / 6.0
 DESYNC_RATE_FACTOR = 2.0
 
 
+class DriveChain(NamedTuple):
+    """What the compiled propulsion reads of a PropulsionModel (advance_<level>; kernel.py)."""
+
+    drive_params: np.ndarray     # [n_rotors, DRIVE_PARAM_SIZE]
+    battery_params: np.ndarray   # battery.py B_* layout
+    table: np.ndarray            # battery open-circuit voltage table
+
+
 @dataclass(frozen=True)
 class PropulsionModel:
     """The drive chain of one airframe at one fidelity level, as arrays for the kernel."""
@@ -97,6 +106,10 @@ class PropulsionModel:
     n_rotors: int
     initial_soc: float
     fidelity: str
+
+    @property
+    def chain(self) -> DriveChain:
+        return DriveChain(self.drive_params, self.battery_params, self.table)
 
 
 def _need(airframe, name: str, section: str, keys: tuple[str, ...] = ()) -> dict:
@@ -263,22 +276,44 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
 
 
 @njit(cache=True, error_model="numpy")
-def _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out):
+def _begin(drive_state, command, load_coef, dt, out):
+    """Refuse a non-finite command or load, or a non-positive dt, before touching the state; then
+    out[:n] holds the start speeds and out[n + 4:] the DC charge per ESC (zeroed) until _finish."""
+    n = drive_state.shape[0]
+    if not dt > 0.0:
+        raise ValueError("advance_propulsion: dt must be positive")
+    for r in range(n):
+        if not (np.isfinite(command[r]) and np.isfinite(load_coef[r])):
+            raise ValueError("advance_propulsion: non-finite command or load coefficient")
+    for r in range(n):
+        out[r] = drive_state[r, W]
+        out[n + 4 + r] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _finish(drive_state, battery_state, dt, battery_params, table, out):
+    """out from what _begin left there (module docstring); ValueError if the drive state is non-finite."""
     n = drive_state.shape[0]
     for r in range(n):
-        out[r] = (drive_state[r, W] - w_start[r]) / dt
-        out[n + 4 + r] = esc_charge[r] / dt
+        out[r] = (drive_state[r, W] - out[r]) / dt
+        out[n + 4 + r] = out[n + 4 + r] / dt
     out[n] = battery.terminal_voltage(battery_state, battery_state[S_CURRENT], battery_params, table)
     out[n + 1] = battery_state[S_CURRENT]
     out[n + 2] = battery_state[S_SOC]
     out[n + 3] = battery_state[S_CHARGE] / 3.6
+    # the kernels run with numpy's error model (no division checks in the hot path): a non-finite
+    # result is caught here, before the rigid body sees it
+    for r in range(n):
+        for c in range(IC + 1):
+            if not np.isfinite(drive_state[r, c]):
+                raise ValueError("advance_propulsion: the drive state became non-finite")
 
 
 @njit(cache=True, error_model="numpy")
 def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Seed 2 eq. 1.17 per rotor, the battery current from the shaft power (module docstring)."""
     n = drive_state.shape[0]
-    power = np.empty(n)
+    power = esc_charge          # each rotor's power, until it becomes its charge below
     total = 0.0
     for r in range(n):
         w0 = drive_state[r, W]
@@ -297,8 +332,8 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
     v = battery.terminal_voltage(battery_state, current, battery_params, table)
     for r in range(n):
         share = power[r] / v if v > 0.0 else 0.0
-        esc_charge[r] = share * dt
         drive_state[r, E_DC] += power[r] * dt
+        esc_charge[r] = share * dt
     battery.step(battery_state, current, v, dt, battery_params)
 
 
@@ -761,8 +796,7 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
     n = drive_state.shape[0]
     n_int = max(1, int(math.ceil(dt / BUS_INTERVAL_S - 1e-9)))
     span = dt / n_int
-    f, e, i, i1, i_avg, u_x, v, up = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
-                                      np.empty(3), np.empty(3))
+    f, e, i, i1, i_avg, u_x, v, up = np.empty((8, 3))
     rs = battery_params[battery.B_RS]
     for _ in range(n_int):
         e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
@@ -784,45 +818,68 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
 
 
 @njit(cache=True, error_model="numpy")
+def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """Ideal rotors: the command is the rotor speed (rad/s); no current is drawn."""
+    _begin(drive_state, command, load_coef, dt, out)
+    for r in range(drive_state.shape[0]):
+        drive_state[r, W] = max(command[r], 0.0)
+    battery.step(battery_state, 0.0, battery.terminal_voltage(battery_state, 0.0, battery_params, table), dt,
+                 battery_params)
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+    for r in range(drive_state.shape[0]):
+        out[r] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level first_order (eq. 1.17)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                 out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, error_model="numpy")
+def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level averaged (sector-averaged motors)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+              out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, error_model="numpy")
+def advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level switching (three-phase motors, commutation resolved)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+               out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, error_model="numpy")
 def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
                        table, out):
-    """Advance the drive chain by dt (s); see the module docstring for the array layout.
+    """Advance the drive chain by dt (s) at a fidelity level; see the module docstring for the layout.
 
     command: throttle 0..1 per rotor (mechanical: rotor speed, rad/s). Raises ValueError on a
     non-finite command or load, or a non-positive dt, before touching the state, and if the drive
-    state comes out non-finite.
+    state comes out non-finite. Compiling it compiles every level: the plant calls the one of its
+    level (advance_mechanical ... advance_switching, same arguments without the level), so a run
+    compiles only that one.
     """
-    n = drive_state.shape[0]
-    if not dt > 0.0:
-        raise ValueError("advance_propulsion: dt must be positive")
-    for r in range(n):
-        if not (np.isfinite(command[r]) and np.isfinite(load_coef[r])):
-            raise ValueError("advance_propulsion: non-finite command or load coefficient")
-    w_start = np.empty(n)
-    esc_charge = np.zeros(n)
-    for r in range(n):
-        w_start[r] = drive_state[r, W]
     if level == MECHANICAL:
-        for r in range(n):
-            drive_state[r, W] = max(command[r], 0.0)
-        battery.step(battery_state, 0.0, battery.terminal_voltage(battery_state, 0.0, battery_params, table), dt,
-                     battery_params)
+        advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                           out)
     elif level == FIRST_ORDER:
-        _first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                     esc_charge)
+        advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                            out)
     elif level == AVERAGED:
-        _averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                  esc_charge)
+        advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                         out)
     else:
-        _switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                   esc_charge)
-    _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out)
-    if level == MECHANICAL:
-        for r in range(n):
-            out[r] = 0.0
-    # the kernels run with numpy's error model (no division checks in the hot path): a non-finite
-    # result is caught here, before the rigid body sees it
-    for r in range(n):
-        for c in range(IC + 1):
-            if not np.isfinite(drive_state[r, c]):
-                raise ValueError("advance_propulsion: the drive state became non-finite")
+        advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                          out)
