@@ -13,7 +13,7 @@ STANDARD_GRAVITY_M_S2 = 9.80665
 _EXPONENT = STANDARD_GRAVITY_M_S2 / (GAS_CONSTANT_J_KG_K * LAPSE_RATE_K_M)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def isa(altitude_m):
     """(temperature K, static pressure Pa, density kg/m^3) at a geopotential altitude below 11 km."""
     t = SEA_LEVEL_TEMPERATURE_K - LAPSE_RATE_K_M * altitude_m

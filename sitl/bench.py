@@ -58,9 +58,9 @@ def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
     plant, cmd, rotor_cmd = _hover_plant(airframe, fidelity)
     servo = cmd.servo_angle_rad if plant.n_servos else np.zeros(1)
     level = propulsion.LEVELS[fidelity]
-    state = kernel.PlantState(plant.x, plant.drive_state, plant.battery_state, plant._load_coef)
-    args = (state, rotor_cmd, servo, plant.wind_ned, STEP_US * 1e-6, 1, plant.home_altitude_m, plant.params,
-            plant._chain, plant._outputs, plant._scratch)
+    # the arguments as Plant.step gives them (the records as plain tuples), so the kernels are the same
+    args = ((plant.x, plant.drive_state, plant.battery_state, plant._load_coef), rotor_cmd, servo, plant.wind_ned,
+            STEP_US * 1e-6, 1, plant.home_altitude_m, *plant._kernel_records)
     run_steps(level, 10, *args)
     n, elapsed = 100, 0.0
     while elapsed < seconds:

@@ -26,7 +26,7 @@ def build_gear_params(airframe) -> tuple[np.ndarray, np.ndarray]:
     return points, params
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _foot(j, pos_ned, vel_ned, dcm, omega, points, params):
     """Normal force of contact point j (<= 0: not in contact) and its velocity (NED)."""
     cx, cy, cz = points[j, 0], points[j, 1], points[j, 2]
@@ -43,7 +43,7 @@ def _foot(j, pos_ned, vel_ned, dcm, omega, points, params):
     return params[G_STIFFNESS] * depth + params[G_DAMPING] * vz, vx, vy, vz
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def contact_count(pos_ned, vel_ned, dcm, omega, points, params):
     """The number of feet in contact (what add_contact_wrench returns), without their forces."""
     n_contact = 0
@@ -53,7 +53,7 @@ def contact_count(pos_ned, vel_ned, dcm, omega, points, params):
     return n_contact
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def add_contact_wrench(pos_ned, vel_ned, dcm, omega, points, params, force_ned, moment_body):
     """Add the ground forces (NED) and their moments about the CoG (body) of every foot; returns
     the number of feet in contact."""

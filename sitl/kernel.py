@@ -15,7 +15,7 @@ integrator can be swapped in.
 
 What a kernel reads and writes comes in named records (numba-compatible named tuples of flat
 float64 arrays, built once by plant.py; the index constants of each array are in its module):
-  KernelParams (plant.py)  the airframe: body, rotors, servos, gear, propeller table   read only
+  KernelParams             the airframe: body, rotors, servos, gear, propeller table   read only
   propulsion.DriveChain    drive_params, battery_params, table                          read only
   PlantState               x, drive, battery, load_coef: what a step advances           in place
   StepOutputs              prop, accel_ned, thrusts, torques, diag: what it reports     written
@@ -24,6 +24,14 @@ There is one step kernel per fidelity level (PLANT_STEPS[level], same arguments)
 compiles only its own level's propulsion. The mechanics compile with numpy's error model (no
 division-by-zero check in the hot path): a non-finite result ends the step with False, checked on
 the whole state at its end.
+
+The step's functions (here and in the physics modules it calls) compile with ``_nrt=False``: numba's
+reference counting of arrays, an atomic operation through a call on every view and record field
+taken, cost more than half of a derivative evaluation (1.0 -> 0.41 us for the tricopter). Without
+it a function must neither allocate (numba refuses to compile that) nor return an array (its
+caller would release a reference it never got): they write into the arrays they are given
+(tests/test_kernel_compile.py checks the return types). Only propulsion._averaged and _switching,
+which allocate their scratch, keep it.
 """
 from __future__ import annotations
 
@@ -32,22 +40,52 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .atmosphere import isa
-from .frame import add_body_drag, rotor_thrusts, rotor_wrench
-from .ground import add_contact_wrench, contact_count
-from .propeller import thrust_torque
-from .propulsion import advance_averaged, advance_first_order, advance_mechanical, advance_switching
-from .rigid_body import B_DRAG, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL, rigid_body_derivatives
+from .atmosphere import STANDARD_GRAVITY_M_S2, isa
+from .frame import add_body_drag, build_rotor_params, rotor_thrusts, rotor_wrench
+from .ground import add_contact_wrench, build_gear_params, contact_count
+from .propeller import build_propeller, thrust_torque
+from .propulsion import DriveChain, advance_averaged, advance_first_order, advance_mechanical, advance_switching
+from .rigid_body import (B_DRAG, B_GRAVITY, B_INERTIA, B_KQ, B_MASS, B_SIZE, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL,
+                         rigid_body_derivatives)
 from .rotations import dcm_body_to_ned
-from .servo import servo_acceleration
+from .servo import build_servo_params, servo_acceleration
 
 # diag layout: filled by derivatives() and end_state_loads()
 D_RHO, D_CONTACTS, D_SIZE = 0, 1, 2
 LOAD_PROBE_RAD_S = 50.0
 # layout of Scratch.work, the scratch space of derivatives()
 MAX_SERVOS = 8
-W_DCM, W_VAIR, W_FB, W_FN, W_M, W_AX, W_AXR, W_SERVO = 0, 9, 12, 15, 18, 21, 24, 27
+W_VAIR, W_FB, W_FN, W_M, W_AX, W_AXR, W_SERVO = 0, 3, 6, 9, 12, 15, 18
 WORK_SIZE = W_SERVO + MAX_SERVOS
+
+
+class KernelParams(NamedTuple):
+    """Everything the compiled kernel needs about one airframe, as flat arrays (a numba record)."""
+
+    body: np.ndarray          # rigid_body.py B_* layout
+    rotors: np.ndarray        # [n_rotors, R_SIZE] (frame.py)
+    servos: np.ndarray        # [max(n_servos, 1), S_SIZE] (servo.py)
+    gear_points: np.ndarray   # contact points, body (ground.py)
+    gear_params: np.ndarray   # ground.py G_* layout
+    prop_scalars: np.ndarray  # propeller.py P_* layout
+    prop_rpm: np.ndarray      # propeller table rows (rpm)
+    prop_adv: np.ndarray      # propeller table columns (advance ratio)
+    prop_ct: np.ndarray       # C_T table
+    prop_cp: np.ndarray       # C_P table
+
+    @classmethod
+    def from_airframe(cls, airframe) -> "KernelParams":
+        b = airframe.section("body")
+        body = np.zeros(B_SIZE)
+        body[B_MASS] = airframe.mass_kg
+        body[B_INERTIA:B_INERTIA + 3] = np.diag(airframe.inertia_kg_m2)
+        body[B_KQ] = b["quaternion_norm_gain_per_s"]
+        body[B_DRAG:B_DRAG + 3] = b["drag_coefficient_n_s2_m2"]
+        body[B_GRAVITY] = STANDARD_GRAVITY_M_S2
+        points, gear = build_gear_params(airframe)
+        p = build_propeller(airframe)
+        return cls(body, build_rotor_params(airframe), build_servo_params(airframe), points, gear,
+                   p.scalars, p.speed_rpm, p.advance_ratio, p.ct, p.cp)
 
 
 class PlantState(NamedTuple):
@@ -72,35 +110,38 @@ class StepOutputs(NamedTuple):
 class Scratch(NamedTuple):
     """Work space of the step, allocated once; nothing in it survives a call."""
 
-    work: np.ndarray       # WORK_SIZE, for derivatives()
+    dcm: np.ndarray        # [3, 3] body -> NED at the state being evaluated
+    work: np.ndarray       # WORK_SIZE (W_* layout), for derivatives()
     rk: np.ndarray         # 5 n_state + n_rotors, for rk4_step()
     speed0: np.ndarray     # rotor speeds at the start of the step
     v0: np.ndarray         # velocity at the start of the step
 
     @classmethod
     def for_sizes(cls, n_state: int, n_rotors: int) -> "Scratch":
-        return cls(np.zeros(WORK_SIZE), np.zeros(5 * n_state + n_rotors), np.zeros(n_rotors), np.zeros(3))
+        return cls(np.zeros((3, 3)), np.zeros(WORK_SIZE), np.zeros(5 * n_state + n_rotors), np.zeros(n_rotors),
+                   np.zeros(3))
 
 
-@njit(cache=True, error_model="numpy")
-def _air(x, wind_ned, home_alt, work):
-    """DCM body -> NED into work[W_DCM], air velocity in body R^T (v - wind) into work[W_VAIR];
-    returns (dcm, v_air, air density)."""
-    dcm = work[W_DCM:W_DCM + 9].reshape((3, 3))
+@njit(cache=True, _nrt=False, error_model="numpy")
+def _air(x, wind_ned, home_alt, scratch):
+    """DCM body -> NED into scratch.dcm, air velocity in body R^T (v - wind) into scratch.work[W_VAIR];
+    returns the air density."""
+    dcm = scratch.dcm
     dcm_body_to_ned(x[QUAT:QUAT + 4], dcm)
-    v_air = work[W_VAIR:W_VAIR + 3]
+    v_air = scratch.work[W_VAIR:W_VAIR + 3]
     for a in range(3):
         v_air[a] = (dcm[0, a] * (x[VEL] - wind_ned[0]) + dcm[1, a] * (x[VEL + 1] - wind_ned[1])
                     + dcm[2, a] * (x[VEL + 2] - wind_ned[2]))
-    return dcm, v_air, isa(home_alt - x[POS + 2])[2]
+    return isa(home_alt - x[POS + 2])[2]
 
 
-@njit(cache=True, error_model="numpy")
-def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, params, dx, thrusts, torques, diag,
-                work):
+@njit(cache=True, _nrt=False, error_model="numpy")
+def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, params, dx, out, scratch):
     """State derivative dx of x = [rigid body (13), servo angle and rate per servo] (params: a
-    KernelParams); also each rotor's thrust and shaft torque, and diag. work: float64[WORK_SIZE]."""
-    dcm, v_air, rho = _air(x, wind_ned, home_alt, work)
+    KernelParams); also each rotor's thrust and shaft torque, and diag, into out (StepOutputs)."""
+    rho = _air(x, wind_ned, home_alt, scratch)
+    dcm, work = scratch.dcm, scratch.work
+    v_air = work[W_VAIR:W_VAIR + 3]
     n_servo = (x.shape[0] - RIGID_STATE_SIZE) // 2
     servo_state = x[RIGID_STATE_SIZE:]
     servo_acc = work[W_SERVO:W_SERVO + MAX_SERVOS]
@@ -117,30 +158,32 @@ def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, para
     omega = x[RATE:RATE + 3]
     rotor_wrench(v_air, omega, rho, rotor_speed, rotor_accel, servo_state, servo_acc, params.rotors, params.servos,
                  params.prop_scalars, params.prop_rpm, params.prop_adv, params.prop_ct, params.prop_cp, force_body,
-                 moment, thrusts, torques, work[W_AX:W_AX + 3], work[W_AXR:W_AXR + 3])
+                 moment, out.thrusts, out.torques, work[W_AX:W_AX + 3], work[W_AXR:W_AXR + 3])
     add_body_drag(v_air, params.body[B_DRAG:B_DRAG + 3], force_body)
     contacts = add_contact_wrench(x[POS:POS + 3], x[VEL:VEL + 3], dcm, omega, params.gear_points, params.gear_params,
                                   force_ned, moment)
     rigid_body_derivatives(x, dcm, force_body, force_ned, moment, params.body, dx)
-    diag[D_RHO] = rho
-    diag[D_CONTACTS] = contacts
+    out.diag[D_RHO] = rho
+    out.diag[D_CONTACTS] = contacts
 
 
-@njit(cache=True, error_model="numpy")
-def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, thrusts, torques, diag, work):
+@njit(cache=True, _nrt=False, error_model="numpy")
+def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, out, scratch):
     """The thrusts, shaft torques and diag that derivatives() would give at x, with the same
     arithmetic, without the rest of a derivative evaluation."""
-    dcm, v_air, rho = _air(x, wind_ned, home_alt, work)
+    rho = _air(x, wind_ned, home_alt, scratch)
+    dcm, work = scratch.dcm, scratch.work
+    v_air = work[W_VAIR:W_VAIR + 3]
     omega = x[RATE:RATE + 3]
     rotor_thrusts(v_air, omega, rho, rotor_speed, x[RIGID_STATE_SIZE:], params.rotors, params.servos,
-                  params.prop_scalars, params.prop_rpm, params.prop_adv, params.prop_ct, params.prop_cp, thrusts,
-                  torques, work[W_AX:W_AX + 3], work[W_AXR:W_AXR + 3])
-    diag[D_RHO] = rho
-    diag[D_CONTACTS] = contact_count(x[POS:POS + 3], x[VEL:VEL + 3], dcm, omega, params.gear_points,
+                  params.prop_scalars, params.prop_rpm, params.prop_adv, params.prop_ct, params.prop_cp, out.thrusts,
+                  out.torques, work[W_AX:W_AX + 3], work[W_AXR:W_AXR + 3])
+    out.diag[D_RHO] = rho
+    out.diag[D_CONTACTS] = contact_count(x[POS:POS + 3], x[VEL:VEL + 3], dcm, omega, params.gear_points,
                                      params.gear_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out, scratch):
     """Advance x by h with classical RK4; rotor speed = speed0 + accel * t, t from t0 (out: the
     StepOutputs the derivative evaluations write their thrusts, torques and diag to)."""
@@ -149,28 +192,27 @@ def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out
     k1, k2, k3, k4 = rk[0:n], rk[n:2 * n], rk[2 * n:3 * n], rk[3 * n:4 * n]
     xs = rk[4 * n:5 * n]
     w = rk[5 * n:5 * n + speed0.shape[0]]
-    thrusts, torques, diag, work = out.thrusts, out.torques, out.diag, scratch.work
     for i in range(w.shape[0]):
         w[i] = speed0[i] + accel[i] * t0
-    derivatives(x, w, accel, servo_cmd, wind_ned, home_alt, params, k1, thrusts, torques, diag, work)
+    derivatives(x, w, accel, servo_cmd, wind_ned, home_alt, params, k1, out, scratch)
     for i in range(w.shape[0]):
         w[i] = speed0[i] + accel[i] * (t0 + 0.5 * h)
     for j in range(n):
         xs[j] = x[j] + 0.5 * h * k1[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k2, thrusts, torques, diag, work)
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k2, out, scratch)
     for j in range(n):
         xs[j] = x[j] + 0.5 * h * k2[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k3, thrusts, torques, diag, work)
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k3, out, scratch)
     for i in range(w.shape[0]):
         w[i] = speed0[i] + accel[i] * (t0 + h)
     for j in range(n):
         xs[j] = x[j] + h * k3[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k4, thrusts, torques, diag, work)
+    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k4, out, scratch)
     for j in range(n):
         x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, params, load_coef):
     """Aerodynamic load coefficient c (M_S = c w^2) of each rotor for the next step, from the shaft
     torques just evaluated; below LOAD_PROBE_RAD_S (where the advance ratio is ill-defined) the static
@@ -185,13 +227,13 @@ def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, params, load_co
                                          params.prop_adv, params.prop_ct, params.prop_cp)[1] / LOAD_PROBE_RAD_S ** 2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _start_speeds(state, scratch):
     for i in range(scratch.speed0.shape[0]):
         scratch.speed0[i] = state.drive[i, 0]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch):
     """Items 3 and 4 of the module docstring, once propulsion has advanced (its mean rotor
     accelerations in out.prop). Returns False if the state went non-finite."""
@@ -205,13 +247,17 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
         rk4_step(x, h, s * h, scratch.speed0, rotor_accel, servo_cmd, wind_ned, home_alt, params, out, scratch)
     for a in range(3):
         out.accel_ned[a] = (x[VEL + a] - v0[a]) / dt
-    end_state_loads(x, state.drive[:, 0], wind_ned, home_alt, params, out.thrusts, out.torques, out.diag,
-                    scratch.work)
+    end_state_loads(x, state.drive[:, 0], wind_ned, home_alt, params, out, scratch)
     update_load_coef(x, state.drive[:, 0], out.thrusts, out.torques, home_alt, params, state.load_coef)
     for j in range(x.shape[0]):
         if not np.isfinite(x[j]):
             return False
     return True
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _named(state, params, chain, out, scratch):
+    return PlantState(*state), KernelParams(*params), DriveChain(*chain), StepOutputs(*out), Scratch(*scratch)
 
 
 # One mechanical step (module docstring) per fidelity level, all with the same arguments:
@@ -221,32 +267,39 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
 #   (StepOutputs), scratch (Scratch).
 # state.load_coef holds the rotors' load at the current state on entry and is updated for the next
 # step. Returns False if the state went non-finite; propulsion raises ValueError if it refuses.
-@njit(cache=True, error_model="numpy")
+# The records may come as named tuples or as plain tuples of their fields in order (what Plant.step
+# passes: numba types a plain tuple of arrays in C, a named tuple in Python, about a microsecond per
+# record and call); the step names them on entry (_named, inlined).
+@njit(cache=True, _nrt=False, error_model="numpy")
 def step_mechanical(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
+    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
     advance_mechanical(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
                        chain.battery_params, chain.table, out.prop)
     _start_speeds(state, scratch)       # ideal rotors: the commanded speed over the whole step
     return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def step_first_order(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
+    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
     _start_speeds(state, scratch)
     advance_first_order(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
                         chain.battery_params, chain.table, out.prop)
     return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def step_averaged(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
+    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
     _start_speeds(state, scratch)
     advance_averaged(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
                      chain.battery_params, chain.table, out.prop)
     return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def step_switching(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
+    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
     _start_speeds(state, scratch)
     advance_switching(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
                       chain.battery_params, chain.table, out.prop)

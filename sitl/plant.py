@@ -10,7 +10,6 @@ in the static equilibrium of its landing gear, so it stays put until the rotors 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import fsolve
@@ -18,14 +17,12 @@ from scipy.optimize import fsolve
 from . import kernel, propulsion
 from .airframe import Airframe
 from .atmosphere import STANDARD_GRAVITY_M_S2
-from .frame import build_rotor_params
 from .faults import PlantFaults
 from .frame import R_THRUST_SCALE
-from .ground import build_gear_params
-from .propeller import build_propeller
-from .rigid_body import B_DRAG, B_GRAVITY, B_INERTIA, B_KQ, B_MASS, B_SIZE, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL
+from .kernel import KernelParams
+from .rigid_body import B_MASS, B_GRAVITY, POS, QUAT, RATE, RIGID_STATE_SIZE, VEL
 from .rotations import dcm_body_to_ned, quaternion_from_euler
-from .servo import S_RATE, build_servo_params
+from .servo import S_RATE
 from .types import ActuatorCommands, Truth
 
 MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
@@ -34,35 +31,6 @@ _GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
 
 class PlantDiverged(RuntimeError):
     """The state became non-finite: the step is refused and the state before it kept."""
-
-
-class KernelParams(NamedTuple):
-    """Everything the compiled kernel needs about one airframe, as flat arrays (a numba record)."""
-
-    body: np.ndarray          # rigid_body.py B_* layout
-    rotors: np.ndarray        # [n_rotors, R_SIZE] (frame.py)
-    servos: np.ndarray        # [max(n_servos, 1), S_SIZE] (servo.py)
-    gear_points: np.ndarray   # contact points, body (ground.py)
-    gear_params: np.ndarray   # ground.py G_* layout
-    prop_scalars: np.ndarray  # propeller.py P_* layout
-    prop_rpm: np.ndarray      # propeller table rows (rpm)
-    prop_adv: np.ndarray      # propeller table columns (advance ratio)
-    prop_ct: np.ndarray       # C_T table
-    prop_cp: np.ndarray       # C_P table
-
-    @classmethod
-    def from_airframe(cls, airframe: Airframe) -> "KernelParams":
-        b = airframe.section("body")
-        body = np.zeros(B_SIZE)
-        body[B_MASS] = airframe.mass_kg
-        body[B_INERTIA:B_INERTIA + 3] = np.diag(airframe.inertia_kg_m2)
-        body[B_KQ] = b["quaternion_norm_gain_per_s"]
-        body[B_DRAG:B_DRAG + 3] = b["drag_coefficient_n_s2_m2"]
-        body[B_GRAVITY] = STANDARD_GRAVITY_M_S2
-        points, gear = build_gear_params(airframe)
-        p = build_propeller(airframe)
-        return cls(body, build_rotor_params(airframe), build_servo_params(airframe), points, gear,
-                   p.scalars, p.speed_rpm, p.advance_ratio, p.ct, p.cp)
 
 
 def state_size(airframe: Airframe) -> int:
@@ -76,12 +44,12 @@ def evaluate_derivatives(params: KernelParams, x: np.ndarray, rotor_speed: np.nd
     Returns (dx, thrust per rotor, shaft torque per rotor)."""
     n = params.rotors.shape[0]
     dx = np.zeros_like(x)
-    thrusts, torques, diag = np.zeros(n), np.zeros(n), np.zeros(kernel.D_SIZE)
+    out = kernel.StepOutputs(np.zeros(2 * n + 4), np.zeros(3), np.zeros(n), np.zeros(n), np.zeros(kernel.D_SIZE))
     kernel.derivatives(x, np.asarray(rotor_speed, float),
                        np.zeros(n) if rotor_accel is None else np.asarray(rotor_accel, float),
                        np.asarray(servo_cmd, float), np.asarray(wind_ned, float), float(home_altitude_m),
-                       params, dx, thrusts, torques, diag, np.empty(kernel.WORK_SIZE))
-    return dx, thrusts, torques
+                       params, dx, out, kernel.Scratch.for_sizes(x.shape[0], n))
+    return dx, out.thrusts, out.torques
 
 
 def ground_equilibrium(params: KernelParams, n_state: int) -> np.ndarray:
@@ -131,6 +99,8 @@ class Plant:
         self._outputs = kernel.StepOutputs(self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
         self._scratch = kernel.Scratch.for_sizes(state_size(airframe), self.n_rotors)
         self._chain = self.propulsion.chain
+        # what the step kernel gets besides the state: the records as plain tuples (kernel.py)
+        self._kernel_records = (tuple(self.params), tuple(self._chain), tuple(self._outputs), tuple(self._scratch))
         self._servo_rate_limit = self.params.servos[:, S_RATE].copy()
         self._mechanical = self.fidelity == "mechanical"
         self._level = propulsion.LEVELS[self.fidelity]
@@ -229,9 +199,9 @@ class Plant:
         n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
         saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
         try:
-            ok = self._step_kernel(kernel.PlantState(self.x, self.drive_state, self.battery_state, self._load_coef),
-                                   rotor_cmd, servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
-                                   self.home_altitude_m, self.params, self._chain, self._outputs, self._scratch)
+            ok = self._step_kernel((self.x, self.drive_state, self.battery_state, self._load_coef), rotor_cmd,
+                                   servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
+                                   self.home_altitude_m, *self._kernel_records)
             why = ""
         except ValueError as e:          # advance_propulsion refused a sub-step: the state is half-advanced
             ok, why = False, f" ({e})"

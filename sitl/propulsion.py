@@ -275,7 +275,7 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
                      for r in range(n)])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _begin(drive_state, command, load_coef, dt, out):
     """Refuse a non-finite command or load, or a non-positive dt, before touching the state; then
     out[:n] holds the start speeds and out[n + 4:] the DC charge per ESC (zeroed) until _finish."""
@@ -290,7 +290,7 @@ def _begin(drive_state, command, load_coef, dt, out):
         out[n + 4 + r] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _finish(drive_state, battery_state, dt, battery_params, table, out):
     """out from what _begin left there (module docstring); ValueError if the drive state is non-finite."""
     n = drive_state.shape[0]
@@ -309,7 +309,7 @@ def _finish(drive_state, battery_state, dt, battery_params, table, out):
                 raise ValueError("advance_propulsion: the drive state became non-finite")
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Seed 2 eq. 1.17 per rotor, the battery current from the shaft power (module docstring)."""
     n = drive_state.shape[0]
@@ -337,7 +337,7 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
     battery.step(battery_state, current, v, dt, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _ramp_response(y0, a0, a1, r, tau, t, ex):
     """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
 
@@ -352,7 +352,7 @@ def _ramp_response(y0, a0, a1, r, tau, t, ex):
     return y, integral, t_integral
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     """One commutation from current i0 (see sector_average).
 
@@ -384,7 +384,7 @@ def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     return t_c, i1, torque_int, square_int
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _recovery(i1, u, r_line, tau, t_r):
     """Line current after t_r from i1 under u, its integral and the integral of its square."""
     if t_r <= 0.0:
@@ -394,7 +394,7 @@ def _recovery(i1, u, r_line, tau, t_r):
             square_integral(i1, u, r_line, a, tau, t_r))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     """Periodic steady state of the 120-degree drive over two sectors (averaged level).
 
@@ -439,7 +439,7 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     """A line current i0 > 0 decaying through a diode, L_ph di/dt = a0 + a1 t - R_ph i (per phase),
     until it reaches zero (Newton from the linear estimate; at most t_max). Returns (duration,
@@ -459,7 +459,7 @@ def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     return t_d, integral, t_integral, t_d * i0 * i0 / 3.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     """Mean torque current and mean sum i_x^2 over an electrical period with one phase open.
 
@@ -485,7 +485,7 @@ def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     return torque_int / (6.0 * t_s), square_int / (6.0 * t_s)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor.
 
@@ -548,7 +548,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     return i_t, i_dc, copper, peak
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=True, error_model="numpy")   # allocates its scratch; explicit, or it would inherit _nrt=False
 def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Sector-averaged motors (sector_average) over sub-steps of at most averaged_substep_s.
 
@@ -597,7 +597,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         battery.step(battery_state, total, v, h, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _track_sync(ds, p, w_e):
     """Start or end an ESC desync (DESYNC column) for one rotor; True while the ESC has lost it.
 
@@ -615,7 +615,7 @@ def _track_sync(ds, p, w_e):
     return False
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
     """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
 
@@ -785,7 +785,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     return charge
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=True, error_model="numpy")   # allocates its scratch; explicit, or it would inherit _nrt=False
 def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Three-phase motors; the bus voltage is held over intervals of at most BUS_INTERVAL_S.
 
@@ -817,7 +817,7 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         battery.step(battery_state, total, v_dd, span, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """Ideal rotors: the command is the rotor speed (rad/s); no current is drawn."""
     _begin(drive_state, command, load_coef, dt, out)
@@ -830,7 +830,7 @@ def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive
         out[r] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level first_order (eq. 1.17)."""
     n = drive_state.shape[0]
@@ -840,7 +840,7 @@ def advance_first_order(drive_state, battery_state, command, load_coef, dt, driv
     _finish(drive_state, battery_state, dt, battery_params, table, out)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level averaged (sector-averaged motors)."""
     n = drive_state.shape[0]
@@ -850,7 +850,7 @@ def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_p
     _finish(drive_state, battery_state, dt, battery_params, table, out)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level switching (three-phase motors, commutation resolved)."""
     n = drive_state.shape[0]
@@ -860,7 +860,7 @@ def advance_switching(drive_state, battery_state, command, load_coef, dt, drive_
     _finish(drive_state, battery_state, dt, battery_params, table, out)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
                        table, out):
     """Advance the drive chain by dt (s) at a fidelity level; see the module docstring for the layout.

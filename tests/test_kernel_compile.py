@@ -57,3 +57,40 @@ def test_compile_notices_name_each_top_level_compile_once_with_its_duration():
     assert "cached in" in lines[0]
     assert lines[1].strip().startswith("compiling") and lines[1].rstrip().endswith("outer ...")
     assert lines[2].strip().startswith("compiled") and "outer in" in lines[2] and lines[2].endswith(" s")
+
+
+def _holds_array(t) -> bool:
+    from numba.core import types
+    if isinstance(t, types.Array):
+        return True
+    return isinstance(t, types.BaseTuple) and any(_holds_array(e) for e in t.types)
+
+
+def test_functions_compiled_without_reference_counting_return_no_arrays():
+    """A function compiled with _nrt=False (kernel.py's docstring) that returned an array would have
+    its caller release a reference it never took (numba checks only that a returned array was an
+    argument): every overload compiled or loaded after a step at each level."""
+    import importlib
+
+    import numpy as np
+    from numba.core.registry import CPUDispatcher
+
+    from sitl.airframe import load_airframe, resolve_airframe_path
+    from sitl.plant import Plant
+    from sitl.types import ActuatorCommands
+
+    airframe = load_airframe(resolve_airframe_path("tricopter"))
+    for level in propulsion.LEVELS:
+        plant = Plant(airframe, level)
+        plant.step(ActuatorCommands(np.full(3, 0.5), np.zeros(1), np.full(3, 400.0)), 4000)
+    checked = []
+    for name in ("kernel", "frame", "rigid_body", "ground", "rotations", "atmosphere", "propeller", "servo",
+                 "battery", "bldc_motor", "esc", "inverter", "propulsion"):
+        module = importlib.import_module(f"sitl.{name}")
+        for attr, f in vars(module).items():
+            if isinstance(f, CPUDispatcher) and f.py_func.__module__ == module.__name__ \
+                    and f.targetoptions.get("_nrt") is False:
+                for cres in f.overloads.values():
+                    assert not _holds_array(cres.signature.return_type), (attr, cres.signature)
+                    checked.append(attr)
+    assert {"derivatives", "update_load_coef", *(f.__name__ for f in kernel.PLANT_STEPS)} <= set(checked)
