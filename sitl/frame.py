@@ -64,7 +64,7 @@ def allocation_matrix(airframe) -> np.ndarray:
     return m
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def thrust_axis(rotor, servo_state, servos, out_axis, out_axis_rate):
     """Thrust axis a_i of a rotor and its rate, turned by its tilt servo (Rodrigues' formula)."""
     ax, ay, az = rotor[R_AXIS], rotor[R_AXIS + 1], rotor[R_AXIS + 2]
@@ -88,7 +88,7 @@ def thrust_axis(rotor, servo_state, servos, out_axis, out_axis_rate):
     out_axis_rate[2] = gdot * (ex * out_axis[1] - ey * out_axis[0])
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def rotor_thrust_torque(row, v_air_body, omega, rho, w, servo_state, servos, prop_scalars, prop_rpm, prop_adv,
                         prop_ct, prop_cp, axis, axis_rate):
     """Thrust T (N, times the rotor's R_THRUST_SCALE) and shaft torque M_S (N m) of one rotor at speed w;
@@ -164,7 +164,7 @@ def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, 
     moment[2] += -dz - (omega[0] * hy - omega[1] * hx)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def add_body_drag(v_air_body, drag_coef, force):
     """Seed 2 eq. 1.19-1.20, f = -C_d v |v| per body axis: it opposes the velocity whatever its sign
     (the printed -C_d v^2 would push a vehicle flying backwards further back)."""

@@ -26,7 +26,7 @@ def build_gear_params(airframe) -> tuple[np.ndarray, np.ndarray]:
     return points, params
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _foot(j, pos_ned, vel_ned, dcm, omega, points, params):
     """Normal force of contact point j (<= 0: not in contact) and its velocity (NED)."""
     cx, cy, cz = points[j, 0], points[j, 1], points[j, 2]

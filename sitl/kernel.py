@@ -122,7 +122,7 @@ class Scratch(NamedTuple):
                    np.zeros(3))
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _air(x, wind_ned, home_alt, scratch):
     """DCM body -> NED into scratch.dcm, air velocity in body R^T (v - wind) into scratch.work[W_VAIR];
     returns the air density."""
@@ -167,7 +167,7 @@ def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, para
     out.diag[D_CONTACTS] = contacts
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, out, scratch):
     """The thrusts, shaft torques and diag that derivatives() would give at x, with the same
     arithmetic, without the rest of a derivative evaluation."""
@@ -183,7 +183,7 @@ def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, out, scratch):
                                      params.gear_params)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out, scratch):
     """Advance x by h with classical RK4; rotor speed = speed0 + accel * t, t from t0 (out: the
     StepOutputs the derivative evaluations write their thrusts, torques and diag to)."""
@@ -227,13 +227,13 @@ def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, params, load_co
                                          params.prop_adv, params.prop_ct, params.prop_cp)[1] / LOAD_PROBE_RAD_S ** 2
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _start_speeds(state, scratch):
     for i in range(scratch.speed0.shape[0]):
         scratch.speed0[i] = state.drive[i, 0]
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch):
     """Items 3 and 4 of the module docstring, once propulsion has advanced (its mean rotor
     accelerations in out.prop). Returns False if the state went non-finite."""

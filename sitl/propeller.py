@@ -54,7 +54,7 @@ def build_propeller(airframe) -> PropellerArrays:
     return PropellerArrays(scalars, empty, empty, np.zeros((1, 1)), np.zeros((1, 1)))
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _bracket(grid, x):
     """Index i and weight t with x ~ grid[i] (1 - t) + grid[i + 1] t, clamped to the grid."""
     n = grid.shape[0]
@@ -68,7 +68,7 @@ def _bracket(grid, x):
     return i, (x - grid[i]) / (grid[i + 1] - grid[i])
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _bilinear(table, i, s, j, t):
     ni, nj = table.shape
     i1 = min(i + 1, ni - 1)
@@ -77,7 +77,7 @@ def _bilinear(table, i, s, j, t):
             + s * ((1 - t) * table[i1, j] + t * table[i1, j1]))
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def coefficients(rpm, advance_ratio, speed_rpm, adv_grid, ct, cp):
     """C_T and C_P at a rotor speed (rpm) and advance ratio (seed 1 Fig. 3)."""
     i, s = _bracket(speed_rpm, rpm)

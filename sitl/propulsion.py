@@ -275,7 +275,7 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
                      for r in range(n)])
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _begin(drive_state, command, load_coef, dt, out):
     """Refuse a non-finite command or load, or a non-positive dt, before touching the state; then
     out[:n] holds the start speeds and out[n + 4:] the DC charge per ESC (zeroed) until _finish."""
@@ -290,7 +290,7 @@ def _begin(drive_state, command, load_coef, dt, out):
         out[n + 4 + r] = 0.0
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def _finish(drive_state, battery_state, dt, battery_params, table, out):
     """out from what _begin left there (module docstring); ValueError if the drive state is non-finite."""
     n = drive_state.shape[0]
@@ -817,7 +817,7 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         battery.step(battery_state, total, v_dd, span, battery_params)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """Ideal rotors: the command is the rotor speed (rad/s); no current is drawn."""
     _begin(drive_state, command, load_coef, dt, out)
@@ -830,7 +830,7 @@ def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive
         out[r] = 0.0
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level first_order (eq. 1.17)."""
     n = drive_state.shape[0]
@@ -840,7 +840,7 @@ def advance_first_order(drive_state, battery_state, command, load_coef, dt, driv
     _finish(drive_state, battery_state, dt, battery_params, table, out)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level averaged (sector-averaged motors)."""
     n = drive_state.shape[0]
@@ -850,7 +850,7 @@ def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_p
     _finish(drive_state, battery_state, dt, battery_params, table, out)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
     """advance_propulsion at level switching (three-phase motors, commutation resolved)."""
     n = drive_state.shape[0]

@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def dcm_body_to_ned(q, out):
     """Rotation matrix body -> NED of a unit quaternion (transpose of seed 1 eq. 51)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -28,7 +28,7 @@ def dcm_body_to_ned(q, out):
     out[2, 2] = w * w - x * x - y * y + z * z
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def quaternion_derivative(q, omega, k_q, out):
     """Seed 1 eq. 49-50: q_dot = 1/2 Omega(w) q + K_q (1 - |q|^2) q, body rates omega (p, q, r)."""
     p, qq, r = omega[0], omega[1], omega[2]

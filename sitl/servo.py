@@ -23,7 +23,7 @@ def build_servo_params(airframe) -> np.ndarray:
     return rows
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def servo_acceleration(angle, rate, command, row):
     """Angular acceleration of the servo output (rad/s^2) for a commanded angle (rad)."""
     target = min(max(command, row[S_MIN]), row[S_MAX])
