@@ -42,7 +42,7 @@ class CompileNotices(event.Listener):
             if self.first:
                 self.first = False
                 self.log(f"compiling the simulator's kernels (first run with these sources; cached in "
-                         f"{config.CACHE_DIR}, later runs load them in about a second)")
+                         f"{config.CACHE_DIR}, later runs load them from there)")
             f = ev.data["dispatcher"].py_func
             self.name = f"{_GROUPS.get(f.__module__, f.__module__)}: {f.__name__}"
             self.log(f"  compiling {self.name} ...")

@@ -31,7 +31,9 @@ taken, cost more than half of a derivative evaluation (1.0 -> 0.41 us for the tr
 it a function must neither allocate (numba refuses to compile that) nor return an array (its
 caller would release a reference it never got): they write into the arrays they are given
 (tests/test_kernel_compile.py checks the return types). Only propulsion._averaged and _switching,
-which allocate their scratch, keep it.
+which allocate their scratch, keep it. The one-caller wrappers and the small physics helpers
+inline at numba's IR level (inline="always"): as separate functions each was its own LLVM module,
+optimised again in every caller (a cold compile 22.3 -> 19.1 s of CPU, a derivative 0.41 -> 0.35 us).
 """
 from __future__ import annotations
 
