@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -86,6 +87,14 @@ DESYNC_LEAD_RAD = math.pi / 6.0
 DESYNC_RATE_FACTOR = 2.0
 
 
+class DriveChain(NamedTuple):
+    """What the compiled propulsion reads of a PropulsionModel (advance_<level>; kernel.py)."""
+
+    drive_params: np.ndarray     # [n_rotors, DRIVE_PARAM_SIZE]
+    battery_params: np.ndarray   # battery.py B_* layout
+    table: np.ndarray            # battery open-circuit voltage table
+
+
 @dataclass(frozen=True)
 class PropulsionModel:
     """The drive chain of one airframe at one fidelity level, as arrays for the kernel."""
@@ -97,6 +106,10 @@ class PropulsionModel:
     n_rotors: int
     initial_soc: float
     fidelity: str
+
+    @property
+    def chain(self) -> DriveChain:
+        return DriveChain(self.drive_params, self.battery_params, self.table)
 
 
 def _need(airframe, name: str, section: str, keys: tuple[str, ...] = ()) -> dict:
@@ -262,23 +275,45 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
                      for r in range(n)])
 
 
-@njit(cache=True, error_model="numpy")
-def _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out):
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _begin(drive_state, command, load_coef, dt, out):
+    """Refuse a non-finite command or load, or a non-positive dt, before touching the state; then
+    out[:n] holds the start speeds and out[n + 4:] the DC charge per ESC (zeroed) until _finish."""
+    n = drive_state.shape[0]
+    if not dt > 0.0:
+        raise ValueError("advance_propulsion: dt must be positive")
+    for r in range(n):
+        if not (np.isfinite(command[r]) and np.isfinite(load_coef[r])):
+            raise ValueError("advance_propulsion: non-finite command or load coefficient")
+    for r in range(n):
+        out[r] = drive_state[r, W]
+        out[n + 4 + r] = 0.0
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _finish(drive_state, battery_state, dt, battery_params, table, out):
+    """out from what _begin left there (module docstring); ValueError if the drive state is non-finite."""
     n = drive_state.shape[0]
     for r in range(n):
-        out[r] = (drive_state[r, W] - w_start[r]) / dt
-        out[n + 4 + r] = esc_charge[r] / dt
+        out[r] = (drive_state[r, W] - out[r]) / dt
+        out[n + 4 + r] = out[n + 4 + r] / dt
     out[n] = battery.terminal_voltage(battery_state, battery_state[S_CURRENT], battery_params, table)
     out[n + 1] = battery_state[S_CURRENT]
     out[n + 2] = battery_state[S_SOC]
     out[n + 3] = battery_state[S_CHARGE] / 3.6
+    # the kernels run with numpy's error model (no division checks in the hot path): a non-finite
+    # result is caught here, before the rigid body sees it
+    for r in range(n):
+        for c in range(IC + 1):
+            if not np.isfinite(drive_state[r, c]):
+                raise ValueError("advance_propulsion: the drive state became non-finite")
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Seed 2 eq. 1.17 per rotor, the battery current from the shaft power (module docstring)."""
     n = drive_state.shape[0]
-    power = np.empty(n)
+    power = esc_charge          # each rotor's power, until it becomes its charge below
     total = 0.0
     for r in range(n):
         w0 = drive_state[r, W]
@@ -297,12 +332,12 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
     v = battery.terminal_voltage(battery_state, current, battery_params, table)
     for r in range(n):
         share = power[r] / v if v > 0.0 else 0.0
-        esc_charge[r] = share * dt
         drive_state[r, E_DC] += power[r] * dt
+        esc_charge[r] = share * dt
     battery.step(battery_state, current, v, dt, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _ramp_response(y0, a0, a1, r, tau, t, ex):
     """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
 
@@ -317,7 +352,7 @@ def _ramp_response(y0, a0, a1, r, tau, t, ex):
     return y, integral, t_integral
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     """One commutation from current i0 (see sector_average).
 
@@ -349,7 +384,7 @@ def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     return t_c, i1, torque_int, square_int
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _recovery(i1, u, r_line, tau, t_r):
     """Line current after t_r from i1 under u, its integral and the integral of its square."""
     if t_r <= 0.0:
@@ -359,7 +394,7 @@ def _recovery(i1, u, r_line, tau, t_r):
             square_integral(i1, u, r_line, a, tau, t_r))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     """Periodic steady state of the 120-degree drive over two sectors (averaged level).
 
@@ -404,7 +439,7 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     """A line current i0 > 0 decaying through a diode, L_ph di/dt = a0 + a1 t - R_ph i (per phase),
     until it reaches zero (Newton from the linear estimate; at most t_max). Returns (duration,
@@ -424,7 +459,7 @@ def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     return t_d, integral, t_integral, t_d * i0 * i0 / 3.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     """Mean torque current and mean sum i_x^2 over an electrical period with one phase open.
 
@@ -450,7 +485,7 @@ def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     return torque_int / (6.0 * t_s), square_int / (6.0 * t_s)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor.
 
@@ -513,7 +548,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     return i_t, i_dc, copper, peak
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=True, error_model="numpy")   # allocates its scratch; explicit, or it would inherit _nrt=False
 def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Sector-averaged motors (sector_average) over sub-steps of at most averaged_substep_s.
 
@@ -562,7 +597,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         battery.step(battery_state, total, v, h, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _track_sync(ds, p, w_e):
     """Start or end an ESC desync (DESYNC column) for one rotor; True while the ESC has lost it.
 
@@ -580,7 +615,7 @@ def _track_sync(ds, p, w_e):
     return False
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
     """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
 
@@ -750,7 +785,7 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
     return charge
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=True, error_model="numpy")   # allocates its scratch; explicit, or it would inherit _nrt=False
 def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Three-phase motors; the bus voltage is held over intervals of at most BUS_INTERVAL_S.
 
@@ -761,8 +796,7 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
     n = drive_state.shape[0]
     n_int = max(1, int(math.ceil(dt / BUS_INTERVAL_S - 1e-9)))
     span = dt / n_int
-    f, e, i, i1, i_avg, u_x, v, up = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
-                                      np.empty(3), np.empty(3))
+    f, e, i, i1, i_avg, u_x, v, up = np.empty((8, 3))
     rs = battery_params[battery.B_RS]
     for _ in range(n_int):
         e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
@@ -783,46 +817,69 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         battery.step(battery_state, total, v_dd, span, battery_params)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """Ideal rotors: the command is the rotor speed (rad/s); no current is drawn."""
+    _begin(drive_state, command, load_coef, dt, out)
+    for r in range(drive_state.shape[0]):
+        drive_state[r, W] = max(command[r], 0.0)
+    battery.step(battery_state, 0.0, battery.terminal_voltage(battery_state, 0.0, battery_params, table), dt,
+                 battery_params)
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+    for r in range(drive_state.shape[0]):
+        out[r] = 0.0
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level first_order (eq. 1.17)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                 out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level averaged (sector-averaged motors)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+              out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table, out):
+    """advance_propulsion at level switching (three-phase motors, commutation resolved)."""
+    n = drive_state.shape[0]
+    _begin(drive_state, command, load_coef, dt, out)
+    _switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+               out[n + 4:2 * n + 4])
+    _finish(drive_state, battery_state, dt, battery_params, table, out)
+
+
+@njit(cache=True, _nrt=False, error_model="numpy")
 def advance_propulsion(level, drive_state, battery_state, command, load_coef, dt, drive_params, battery_params,
                        table, out):
-    """Advance the drive chain by dt (s); see the module docstring for the array layout.
+    """Advance the drive chain by dt (s) at a fidelity level; see the module docstring for the layout.
 
     command: throttle 0..1 per rotor (mechanical: rotor speed, rad/s). Raises ValueError on a
     non-finite command or load, or a non-positive dt, before touching the state, and if the drive
-    state comes out non-finite.
+    state comes out non-finite. Compiling it compiles every level: the plant calls the one of its
+    level (advance_mechanical ... advance_switching, same arguments without the level), so a run
+    compiles only that one.
     """
-    n = drive_state.shape[0]
-    if not dt > 0.0:
-        raise ValueError("advance_propulsion: dt must be positive")
-    for r in range(n):
-        if not (np.isfinite(command[r]) and np.isfinite(load_coef[r])):
-            raise ValueError("advance_propulsion: non-finite command or load coefficient")
-    w_start = np.empty(n)
-    esc_charge = np.zeros(n)
-    for r in range(n):
-        w_start[r] = drive_state[r, W]
     if level == MECHANICAL:
-        for r in range(n):
-            drive_state[r, W] = max(command[r], 0.0)
-        battery.step(battery_state, 0.0, battery.terminal_voltage(battery_state, 0.0, battery_params, table), dt,
-                     battery_params)
+        advance_mechanical(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                           out)
     elif level == FIRST_ORDER:
-        _first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                     esc_charge)
+        advance_first_order(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                            out)
     elif level == AVERAGED:
-        _averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                  esc_charge)
+        advance_averaged(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                         out)
     else:
-        _switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
-                   esc_charge)
-    _finish(drive_state, battery_state, w_start, esc_charge, dt, battery_params, table, out)
-    if level == MECHANICAL:
-        for r in range(n):
-            out[r] = 0.0
-    # the kernels run with numpy's error model (no division checks in the hot path): a non-finite
-    # result is caught here, before the rigid body sees it
-    for r in range(n):
-        for c in range(IC + 1):
-            if not np.isfinite(drive_state[r, c]):
-                raise ValueError("advance_propulsion: the drive state became non-finite")
+        advance_switching(drive_state, battery_state, command, load_coef, dt, drive_params, battery_params, table,
+                          out)
