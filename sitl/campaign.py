@@ -604,7 +604,7 @@ def run_campaign(campaign: Campaign, out: Path, *, workers: int | None = None, s
             failed += row["outcome"] != "passed"
             bar.update(1)
             bar.set_postfix(failed=failed, running=min(len(running), len(client.scheduler_info()["workers"])))
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemExit):      # Ctrl-C (`python -m sitl.cli` turns a signal into SystemExit)
         client.cancel(list(futures.futures))     # queued runs are dropped; a remote worker ends its current one
         log(f"\ninterrupted: {len(running)} runs not finished (they are not recorded; --resume {out} flies them)")
         raise
@@ -751,6 +751,8 @@ def campaign_command(args) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except SystemExit as e:                       # a stop signal, as SystemExit(128 + signal) from sitl.cli
+        return e.code if isinstance(e.code, int) else 130
     return 0 if all(r["outcome"] == "passed" for r in rows) else 1
 
 
