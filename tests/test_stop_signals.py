@@ -73,9 +73,10 @@ def test_a_stop_during_start_up_exits_cleanly(sig):
 def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path):
     """An empty numba cache: the tricopter's switching kernel compiles for tens of seconds before any
     port opens."""
-    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path)}, airframe="tricopter")
-    time.sleep(4.0)
-    assert d.proc.poll() is None
+    # NUMBA_CACHE_DIR too: sitl set it in this process's environment, which the daemon inherits
+    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "numba")},
+               airframe="tricopter")
+    d.read_until(b"compiling plant")            # sitl/compile_notice.py: the plant's step is compiling now
     d.stop(signal.SIGTERM, "cold numba compile")
     assert b"listening on" not in d.out, d.out
     assert b"stopped by SIGTERM during start-up" in d.out, d.out
