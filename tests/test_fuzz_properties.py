@@ -162,7 +162,9 @@ def test_ardupilot_link_counts_add_up_and_resets_only_on_a_restart(ap_link, stre
             fc, rate, pwm = item
             fc = last + fc if -3 <= fc <= 3 else fc
             data = encode_servo_packet(rate, max(fc, 0), pwm)
-        req = link._handle(data, ("127.0.0.1", 1))
+        n = min(len(data), len(link._rx))       # what recvfrom_into(link._rx) leaves of the datagram
+        link._rx[:n] = data[:n]
+        req = link._handle(n, ("127.0.0.1", 1))
         if req is not None:
             assert req.dt_us > 0 and np.all(np.isfinite(req.commands.rotor_throttle))
             if req.reset:
