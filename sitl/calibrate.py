@@ -711,7 +711,7 @@ def add_arguments(p) -> None:
     p.add_argument("--poles", type=options.ranged_int(2, 100, "a pole count"), required=True, help="magnet poles (e.g. 14 for a 12N14P motor)")
     p.add_argument("--diameter-m", type=options.ranged_float(0.01, 5.0, "a diameter (m)"), required=True, help="propeller diameter (m)")
     p.add_argument("--blades", type=options.ranged_int(2, 8, "a blade count"), default=2, help="propeller blade count (default 2)")
-    p.add_argument("--base", default=None,
+    p.add_argument("--base", type=options.nonempty, default=None,
                    help="airframe whose motor/ESC/propeller sections are replaced (default: the shipped one with the "
                         "nearest propeller diameter)")
     p.add_argument("--out", type=options.nonempty, required=True, help="the airframe file to write")

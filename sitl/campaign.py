@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .airframe import read_text_file
 from .flight_test import PROJECT, die_with_parent
 
 AUTOPILOTS = {"px4": "px4", "fake_px4": "px4", "arducopter": "ardupilot", "fake_arducopter": "ardupilot"}
@@ -201,9 +202,8 @@ def load_campaign(path) -> Campaign:
     """Read and check a campaign file; every run's parameters are drawn here, from the seed alone."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
-        doc = tomllib.loads(raw.decode())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        doc = tomllib.loads(read_text_file(path))
+    except (OSError, ValueError) as e:              # tomllib.TOMLDecodeError is a ValueError
         raise CampaignError(f"{path}: {e}") from None
     known = {"campaign", "autopilot", "flight", "pass", "grid", "monte_carlo"}
     for key in doc:

@@ -161,8 +161,8 @@ def add_bench(sub) -> None:
                    help="lockstep steps per run (3 runs per CPU placement; default 3000)")
     p.add_argument("--json", action="store_true")
     real = p.add_argument_group("real autopilots, their built-in physics against sitl run (docs/performance.md)")
-    real.add_argument("--px4-build", metavar="DIR", help="PX4 SITL build (build/px4_sitl_default)")
-    real.add_argument("--arducopter", metavar="BIN", help="ArduCopter SITL binary (build/sitl/bin/arducopter)")
+    real.add_argument("--px4-build", type=options.nonempty, metavar="DIR", help="PX4 SITL build (build/px4_sitl_default)")
+    real.add_argument("--arducopter", type=options.nonempty, metavar="BIN", help="ArduCopter SITL binary (build/sitl/bin/arducopter)")
     real.add_argument("--sim-rate", type=int, action="append", metavar="HZ",
                       help="ArduCopter SIM_RATE_HZ, both sides (repeatable; default 1200)")
     real.add_argument("--window", type=float, default=10.0, help="wall seconds per speed measurement (default 10)")

@@ -207,7 +207,7 @@ FLAKY = """
 name = "flaky"
 seed = 3
 airframes = ["quad_x"]
-timeout_s = 45
+timeout_s = 30
 
 [autopilot]
 kind = "fake_arducopter"
@@ -256,7 +256,7 @@ def test_ctrl_c_stops_the_campaign_and_every_flight_it_started(tmp_path):
     airborne on a LocalCluster: exit 130, and no daemon or autopilot of it is left running."""
     flights = Path(__file__).parent / "campaign_flights" / "flights.py"
     text = FLAKY.replace("{flights}:by_index", f"{flights}:hang").replace("[0.0, 1.0, 2.0]", "[0.0, 1.0]")
-    path = write(tmp_path, text.replace("timeout_s = 45", "timeout_s = 600"))
+    path = write(tmp_path, text.replace("timeout_s = 30", "timeout_s = 600"))
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "campaign", str(path), "--workers", "2", "--out", str(out),
