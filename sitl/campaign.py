@@ -202,7 +202,8 @@ def load_campaign(path) -> Campaign:
     """Read and check a campaign file; every run's parameters are drawn here, from the seed alone."""
     path = Path(path)
     try:
-        doc = tomllib.loads(read_text_file(path))
+        text = read_text_file(path)
+        doc = tomllib.loads(text)
     except (OSError, ValueError) as e:              # tomllib.TOMLDecodeError is a ValueError
         raise CampaignError(f"{path}: {e}") from None
     known = {"campaign", "autopilot", "flight", "pass", "grid", "monte_carlo"}
@@ -287,7 +288,7 @@ def load_campaign(path) -> Campaign:
             if spec.overrides:
                 airframe_with_overrides(airframe, spec.overrides, f"{path}: run {index}")
             runs.append(spec)
-    return Campaign(path, name, seed, runs, axes, retries, hashlib.sha256(raw).hexdigest())
+    return Campaign(path, name, seed, runs, axes, retries, hashlib.sha256(text.encode()).hexdigest())
 
 
 # --- one run, in its own process (python -m sitl.campaign --run-one DIR) -----------------------------
