@@ -115,7 +115,12 @@ def add_trim(sub) -> None:
 # --- sitl bench ---------------------------------------------------------------------------------
 def cmd_bench(args) -> int:
     if args.px4_build or args.arducopter:
+        import os
         from .autopilot_bench import run
+        if args.px4_build and not os.path.isfile(os.path.join(args.px4_build, "bin", "px4")):
+            raise ValueError(f"--px4-build {args.px4_build}: no bin/px4 in it (expected build/px4_sitl_default)")
+        if args.arducopter and not (os.path.isfile(args.arducopter) and os.access(args.arducopter, os.X_OK)):
+            raise ValueError(f"--arducopter {args.arducopter}: not an executable file (build/sitl/bin/arducopter)")
         run(args.px4_build, args.arducopter, rates=args.sim_rate or [1200], window_s=args.window,
             airframes=args.airframe or ("quad_x", "tricopter"))
         return 0
