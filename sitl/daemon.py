@@ -407,7 +407,10 @@ def exit_now(code: int) -> None:
 
 
 def _log(text: str) -> None:
-    print(f"sitl: {text}", flush=True)
+    """One line in one write: the vehicles of `sitl run --count K` share a pipe, and print() writes
+    the text and its newline apart on an unbuffered stream, so two lines could run together."""
+    sys.stdout.write(f"sitl: {text}\n")
+    sys.stdout.flush()
 
 
 def main(argv=None) -> int:
