@@ -4,11 +4,14 @@ Machine-readable output (``--json``) is part of the interface: scripts and CI re
 """
 from __future__ import annotations
 
-if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+if __name__ == "__main__":
+    # A stop signal while the imports below run: nothing is open yet, so exit at once. Not by raising
+    # SystemExit: raised inside a destructor (llvmlite's ObjectRef.__del__ while numba loads) it is
+    # printed as "Exception ignored" and swallowed, and the daemon ran on (fresh-clone CI, SIGINT).
+    import os as _os
     import signal as _signal
-    import sys as _sys
     for _sig in (_signal.SIGINT, _signal.SIGTERM):
-        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+        _signal.signal(_sig, lambda signum, frame: _os._exit(128 + signum))
 
 import argparse
 import json

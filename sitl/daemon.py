@@ -15,11 +15,14 @@ own ``--speedup``, §2.4) is never slowed down.
 """
 from __future__ import annotations
 
-if __name__ == "__main__":      # a stop signal while the imports below run: exit quietly, no traceback
+if __name__ == "__main__":
+    # A stop signal while the imports below run: nothing is open yet, so exit at once. Not by raising
+    # SystemExit: raised inside a destructor (llvmlite's ObjectRef.__del__ while numba loads) it is
+    # printed as "Exception ignored" and swallowed, and the daemon ran on (fresh-clone CI, SIGINT).
+    import os as _os
     import signal as _signal
-    import sys as _sys
     for _sig in (_signal.SIGINT, _signal.SIGTERM):
-        _signal.signal(_sig, lambda signum, frame: _sys.exit(128 + signum))
+        _signal.signal(_sig, lambda signum, frame: _os._exit(128 + signum))
 
 import argparse
 import os
@@ -183,11 +186,6 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_monitoring_arguments(p)
 
 
-class StopRequested(BaseException):
-    """SIGINT/SIGTERM before the loop runs (a BaseException, as KeyboardInterrupt: nothing catches it
-    on the way out of a compile or a bind)."""
-
-
 def _stop_on_signals(stop: threading.Event, on_stop) -> dict:
     """Install the SIGINT/SIGTERM handlers of ``sitl run``: set ``stop`` and call ``on_stop()`` (which
     closes the link, so a blocked ``next_step`` returns None within its poll interval). Returns the
@@ -207,8 +205,13 @@ def run_command(args: argparse.Namespace) -> int:
     opened: dict = {}
 
     def on_stop(signum):
-        if "link" not in opened:              # still starting up: unwind from wherever we are
-            raise StopRequested(signum)
+        if "link" not in opened:
+            # Still starting up (compile, bind): nothing is flown or written yet, and the ports and
+            # instance locks close with the process, so exit here. An exception raised from this
+            # handler lands wherever the main thread is, often in a destructor (numba and llvmlite
+            # free compiler objects in __del__ all through a compile), which swallows it.
+            _log(f"stopped by {signal.Signals(signum).name} during start-up")
+            os._exit(0)
         opened["link"].close()
 
     previous = _stop_on_signals(stop, on_stop)
@@ -224,32 +227,26 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
     from sitl.sensors import Home, SensorConfig
 
     try:
+        options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
+        airframe = load_airframe(resolve_airframe_path(args.airframe))
+        speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
+        home = Home.from_env()
+        plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+        plant.warm_up()
+        kw = {"home": home, "battery_port": args.px4_battery_port,
+              "sensor_config": SensorConfig(seed=args.sensor_seed),
+              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
+        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+        from sitl.monitoring import attach_monitoring
         try:
-            options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
-            airframe = load_airframe(resolve_airframe_path(args.airframe))
-            speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
-            home = Home.from_env()
-            plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-            plant.warm_up()
-            kw = {"home": home, "battery_port": args.px4_battery_port,
-                  "sensor_config": SensorConfig(seed=args.sensor_seed),
-                  "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
-            link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
-            from sitl.monitoring import attach_monitoring
-            try:
-                monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
-            except BaseException:
-                link.close()
-                raise
-        except (AirframeError, ValueError, OSError) as e:
-            print(f"sitl run: {e}", file=sys.stderr)
-            return 2
-        opened["link"] = link          # from here a stop signal closes the link instead
-        if stop.is_set():
+            monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
+        except BaseException:
             link.close()
-    except StopRequested as e:
-        _log(f"stopped by {signal.Signals(e.args[0]).name} during start-up")
-        return 0
+            raise
+    except (AirframeError, ValueError, OSError) as e:
+        print(f"sitl run: {e}", file=sys.stderr)
+        return 2
+    opened["link"] = link          # from here a stop signal closes the link instead
     pace = ("paced by the autopilot" if link.paces_itself else
             "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "
