@@ -132,8 +132,8 @@ def test_baro_and_gps_are_clipped_to_what_their_parts_report():
                                    altitude_amsl_m=Home().alt_m - p[2])
 
     suite = SensorSuite(Home(), SensorConfig(magnetic_year=2026.9, gps_delay_us=0))
-    high = SensorSuite(Home(), SensorConfig(magnetic_year=2026.9)).sample(truth_at(4000, position=(0.0, 0.0, -30000.0)))
-    assert isa(30000.0 + 488.0)[1] < 1000.0 and high.pressure_pa == pytest.approx(1000.0)       # MS5611: 10 mbar
+    high = SensorSuite(Home(), SensorConfig(magnetic_year=2026.9)).sample(truth_at(4000, position=(0.0, 0.0, -35000.0)))
+    assert isa(35000.0 + 488.0)[1] < 1000.0 and high.pressure_pa == pytest.approx(1000.0)       # MS5611: 10 mbar
     low = SensorSuite(Home(), SensorConfig(magnetic_year=2026.9)).sample(truth_at(4000, position=(0.0, 0.0, 3500.0)))
     assert isa(488.0 - 3500.0)[1] > 120000.0 and low.pressure_pa == pytest.approx(120000.0)     # 1200 mbar
     fixes = [suite.sample(truth_at(4000 * k, position=(0.0, 0.0, -60000.0), velocity=(700.0, 0.0, -100.0))).gps
