@@ -42,47 +42,6 @@ PROJECT = Path(__file__).resolve().parent.parent
 ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0, 0.0)
 
 
-GCS_BASE_PORT, GCS_PORT_STEP = 14550, 10      # where the tests' autopilots send their GCS stream: 14550 + 10 N
-PX4_GCS_LOCAL_BASE = 18570                   # PX4's GCS link binds 18570 + N (px4-rc.mavlink)
-
-
-def instance_ports(autopilot: str, instance: int) -> list[int]:
-    """Every loopback port a test vehicle of this instance uses: the daemon's (sitl.options), the GCS
-    port 14550 + 10 N and, with PX4, its GCS link's 18570 + N."""
-    from sitl.options import instance_ports as daemon_ports
-    ports = [base + step * instance for base, step in daemon_ports(autopilot).values()]
-    ports.append(GCS_BASE_PORT + GCS_PORT_STEP * instance)
-    if autopilot == "px4":
-        ports.append(PX4_GCS_LOCAL_BASE + instance)
-    return ports
-
-
-def _free_now(port: int) -> bool:
-    import socket
-    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
-        with socket.socket(socket.AF_INET, kind) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-    return True
-
-
-def free_instance(autopilot: str = "px4", count: int = 1, first: int = 1) -> int:
-    """An instance N >= first whose vehicles N .. N + count - 1 find every port free (instance_ports,
-    TCP and UDP): tests must not need a default port, where a running daemon or autopilot may sit.
-    Drawn at random, so that two test runs on one machine rarely draw the same one."""
-    import random
-    from sitl.options import max_instance
-    top = min(max_instance(autopilot), (65535 - GCS_BASE_PORT) // GCS_PORT_STEP) - count + 1
-    candidates = list(range(first, top + 1))
-    random.shuffle(candidates)
-    for n in candidates:
-        if all(_free_now(p) for k in range(count) for p in instance_ports(autopilot, n + k)):
-            return n
-    raise RuntimeError(f"no {autopilot} instance with all its ports free on 127.0.0.1")
-
-
 def die_with_parent() -> None:
     """In the child before exec (preexec_fn): SIGTERM when the thread that started it goes (Linux
     prctl PR_SET_PDEATHSIG), so a killed test or campaign worker leaves no daemon or autopilot behind."""

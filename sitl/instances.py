@@ -106,17 +106,21 @@ class Reservation:
         self.release()
 
 
-def reserve(stack: str, first: int = FIRST_INSTANCE, last: int = LAST_INSTANCE) -> Reservation:
-    """The first instance in first..last whose number and ports no other holder has locked and no
-    other process has bound; raises RuntimeError naming what was busy when there is none."""
+def reserve(stack: str, first: int = FIRST_INSTANCE, last: int = LAST_INSTANCE, count: int = 1) -> Reservation:
+    """The first instance N in first..last such that no other holder has locked, and no other process
+    has bound, the number or a port of any of N .. N + count - 1 (``sitl run --count``); raises
+    RuntimeError naming what was busy when there is none."""
     if stack not in PORTS:
         raise ValueError(f"unknown autopilot stack {stack!r}: expected one of {sorted(PORTS)}")
+    if count < 1:
+        raise ValueError(f"count {count}: expected at least 1 instance")
     where = lock_dir()
     busy = []
-    for n in range(first, last + 1):
-        ports = PORTS[stack](n)
+    for n in range(first, last - count + 2):
+        ports = [port for k in range(count) for port in PORTS[stack](n + k)]
         fds = []
-        for name in [f"instance-{n}"] + [f"{proto}-{port}" for proto, port in ports]:
+        names = [f"instance-{n + k}" for k in range(count)] + [f"{proto}-{port}" for proto, port in ports]
+        for name in names:
             fd = _try_lock(where / f"{name}.lock")
             if fd is None:
                 break

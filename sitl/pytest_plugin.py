@@ -44,6 +44,7 @@ class TestInstances:
 
     def __init__(self):
         self.held: list[Reservation] = []
+        self._free: list[Reservation] = []
         self._taken = {"daemon": 0, "autopilot": 0}
 
     def take(self, role: str, stack: str) -> int:
@@ -57,8 +58,14 @@ class TestInstances:
                         f"({held.stack} and {stack}): pass instance= to pair them by hand")
         return held.instance
 
+    def free(self, stack: str, count: int = 1) -> int:
+        """An instance N whose vehicles N .. N + count - 1 this test holds (for a ``sitl run`` or an
+        autopilot a test starts itself, without the factories below)."""
+        self._free.append(reserve(stack, count=count))
+        return self._free[-1].instance
+
     def release(self) -> None:
-        for r in self.held:
+        for r in [*self.held, *self._free]:
             r.release()
 
 

@@ -79,7 +79,6 @@ def _steady_point(model, prop, rotor: int, throttle: float, rho: float) -> dict:
     out = np.zeros(6)
     window = int(round(SETTLE_WINDOW_S / STEP_S))
     history = []
-    acc = np.zeros(4)   # sums over the window: current, voltage x current, w, energy drawn
     for k in range(int(MAX_TIME_S / STEP_S)):
         w = max(ds[0, propulsion.W], 1.0)
         load[0] = _load(prop, w, rho)[1] / (w * w)

@@ -22,7 +22,6 @@ from mavlink_bridge.fake_ardupilot import FakeArduPilot
 from sitl.airframe import load_airframe, resolve_airframe_path
 from sitl.ardupilot_params import parm_path, read_parm
 from sitl.daemon import Pacer, run_loop
-from sitl.flight_test import free_instance
 from sitl.plant import Plant
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -111,10 +110,10 @@ def ap_channel_of_first_motor(name: str) -> int:
     return load_airframe(resolve_airframe_path(name)).section("ardupilot")["motor_channels"][0]
 
 
-def test_daemon_subprocess_flies_and_resets_when_arducopter_restarts():
+def test_daemon_subprocess_flies_and_resets_when_arducopter_restarts(sitl_instances):
     """`python -m sitl.daemon --autopilot ardupilot` as a real process: take-off and landing, then a
     restarted ArduCopter (new port, frame_count 0) gets a plant back at rest on the ground."""
-    n = free_instance("ardupilot")
+    n = sitl_instances.free("ardupilot")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "sitl.daemon", "--airframe", "quad_x", "--autopilot", "ardupilot",
                              "--instance", str(n), "--no-log"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -230,9 +230,8 @@ def test_link_is_an_autopilot_link_bound_to_loopback(link):
     assert ardupilot_port(0) == 9002 and ardupilot_port(3) == 9032
 
 
-def test_make_link_binds_9002_plus_10_n(tri):
-    from sitl.flight_test import free_instance
-    n = free_instance("ardupilot")
+def test_make_link_binds_9002_plus_10_n(tri, sitl_instances):
+    n = sitl_instances.free("ardupilot")
     lk = make_link(tri, instance=n)
     try:
         assert lk.address == ("127.0.0.1", 9002 + 10 * n)

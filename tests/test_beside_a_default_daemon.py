@@ -1,7 +1,7 @@
 """The port-sensitive paths beside a real `sitl run` on the default ports (issue 13 item 10): PX4 TCP
 4560 and monitoring UDP 15600 held by a daemon (started here if they are free, else someone else
 holds them already), a second daemon on the defaults refuses with a message, `sitl demo` flies on
-a free port, and free_instance never hands out the defaults."""
+a free port, and the instances tests draw (sitl/instances.py) are never the defaults."""
 from __future__ import annotations
 
 import os
@@ -12,14 +12,14 @@ import sys
 import time
 from pathlib import Path
 
-from sitl.flight_test import _free_now, free_instance, instance_ports
+from sitl.instances import port_is_free, reserve
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def _start_default_daemon():
-    if not all(_free_now(p) for p in (4560, 15600)):
+    if not (port_is_free("tcp", 4560) and port_is_free("udp", 15600)):
         return None                                           # held already: the situation under test
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--no-log"], cwd=ROOT,
                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -34,9 +34,10 @@ def _start_default_daemon():
 def test_the_port_sensitive_paths_beside_a_daemon_on_the_default_ports():
     daemon = _start_default_daemon()
     try:
-        assert not _free_now(4560) and not _free_now(15600)
-        n = free_instance("px4")
-        assert n != 0 and all(_free_now(p) for p in instance_ports("px4", n))
+        assert not port_is_free("tcp", 4560) and not port_is_free("udp", 15600)
+        with reserve("px4") as drawn:
+            assert drawn.instance != 0 and ("tcp", 4560) not in drawn.ports and ("udp", 15600) not in drawn.ports
+            assert all(port_is_free(proto, port) for proto, port in drawn.ports)
         second = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--no-log"], cwd=ROOT,
                                 env=ENV, capture_output=True, text=True, timeout=300)
         assert second.returncode == 2 and "Traceback" not in second.stderr, second.stderr

@@ -179,10 +179,9 @@ def _scratch(tmp_path) -> str:
     return str(d)
 
 
-def test_every_option_of_every_subcommand_with_nonsense_gives_a_message_not_a_traceback(tmp_path):
-    from sitl.flight_test import free_instance
+def test_every_option_of_every_subcommand_with_nonsense_gives_a_message_not_a_traceback(tmp_path, sitl_instances):
     scratch = _scratch(tmp_path)
-    first, second = free_instance("px4"), free_instance("px4")
+    first, second = sitl_instances.free("px4"), sitl_instances.free("px4")
     all_cases = cases(scratch, first)
     assert {c["command"] for c in all_cases} >= {"run", "demo", "trim", "bench", "airframe check", "plot"}
     assert len(all_cases) > 300

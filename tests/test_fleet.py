@@ -8,6 +8,7 @@ import sys
 import time
 
 from sitl.fleet import child_argv
+from sitl.flight_test import PROJECT
 
 
 def test_child_arguments_replace_count_and_instance():
@@ -15,10 +16,9 @@ def test_child_arguments_replace_count_and_instance():
     assert child_argv(argv, 6) == ["--airframe", "quad_x", "--fast", "--instance", "6"]
 
 
-def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path):
-    from sitl.flight_test import free_instance
-    n = free_instance("ardupilot", count=2)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def test_two_vehicles_from_one_command_listen_on_their_own_ports(tmp_path, sitl_instances):
+    n = sitl_instances.free("ardupilot", count=2)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(PROJECT))
     p = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
                           "--instance", str(n), "--count", "2", "--no-log"], cwd=tmp_path, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

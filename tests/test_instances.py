@@ -68,3 +68,15 @@ def test_none_free_says_what_was_busy():
     with reserve("px4", first=5, last=5):
         with pytest.raises(RuntimeError, match="no free px4 instance in 5..5"):
             reserve("px4", first=5, last=5)
+
+
+def test_a_fleet_reservation_holds_consecutive_instances_that_no_one_else_gets():
+    """`sitl run --count 3` needs N, N + 1, N + 2: all locked at once, and passed over when any is busy."""
+    with reserve("ardupilot") as single:
+        with reserve("ardupilot", count=3) as fleet:
+            assert fleet.instance > single.instance
+            assert set(fleet.ports) == {p for k in range(3) for p in ardupilot_ports(fleet.instance + k)}
+            with reserve("ardupilot") as after:
+                assert not fleet.instance <= after.instance <= fleet.instance + 2
+    with pytest.raises(ValueError, match="count 0"):
+        reserve("px4", count=0)

@@ -18,7 +18,6 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from mavlink_bridge import monitor  # noqa: E402
 from mavlink_bridge.esc_messages import ESC_INFO, ESC_STATUS  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
-from sitl.flight_test import free_instance  # noqa: E402
 from sitl.monitoring import Monitoring  # noqa: E402
 from sitl.plant import Plant  # noqa: E402
 from sitl.reference_controller import ReferenceController, VehicleState  # noqa: E402
@@ -334,9 +333,9 @@ def test_param_set_failed_motor_makes_the_quad_lose_attitude(hover):
     assert info and info[-1].failure_flags[0] == 64 and info[-1].info == 0b1110
 
 
-def test_two_instances_side_by_side_have_their_own_ports_and_sysids():
+def test_two_instances_side_by_side_have_their_own_ports_and_sysids(sitl_instances):
     a = load_airframe(resolve_airframe_path("quad_x"))
-    first = free_instance("ardupilot", count=2)
+    first = sitl_instances.free("ardupilot", count=2)
     vehicles = [Monitoring(Plant(a), instance=n, log_dir=None, log=lambda s: None) for n in (first, first + 1)]
     try:
         assert [v.monitor.endpoint for v in vehicles] == [("127.0.0.1", 15600 + first), ("127.0.0.1", 15601 + first)]
@@ -368,7 +367,7 @@ def test_port_and_sysid_rules():
     assert monitor.parse_rates(["attitude=100", "WIND_COV=0"]) == {"ATTITUDE": 100.0, "WIND_COV": 0.0}
 
 
-def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_path):
+def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_path, sitl_instances):
     """`python -m sitl.daemon` as a real process with the fake ArduCopter flying it: the monitoring
     link streams the truth under sysid 200 + N on 15600 + N, a PARAM_SET in flight and a scenario
     event change the wind, and the run leaves its truth log."""
@@ -385,7 +384,7 @@ def test_daemon_subprocess_is_watched_and_perturbed_while_arducopter_flies(tmp_p
     from sitl.truth_log import read_csv
 
     root = Path(__file__).resolve().parent.parent
-    n = free_instance("ardupilot")
+    n = sitl_instances.free("ardupilot")
     scenario = tmp_path / "gust.txt"
     scenario.write_text("4.0 SIM_WIND_DIR=90\n")
     proc = subprocess.Popen(

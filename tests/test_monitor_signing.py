@@ -74,7 +74,7 @@ def test_unsigned_or_wrongly_signed_state_changes_are_refused_and_reported(signe
     texts = [t.text for t in of(msgs, "STATUSTEXT")]
     assert f"refused msg 23: {reason} (signing on)" in texts             # told once (1/s), about the first
     assert of(msgs, "SYS_STATUS")[-1].errors_count2 == 2
-    assert any(f"refused message 23 from 127.0.0.1" in line and reason in line for line in signed.messages)
+    assert any("refused message 23 from 127.0.0.1" in line and reason in line for line in signed.messages)
     # reading needs no signature
     c.mav.param_request_read_send(0, 0, b"SIM_WIND_SPD", -1)
     assert c.recv_match(type="PARAM_VALUE", blocking=True, timeout=3).param_value == 0.0

@@ -241,9 +241,8 @@ def test_udp_mode_px4_listens_and_we_send_first():
     assert link.stats.sessions == 1 and link.stats.lockstep_timeouts <= 2
 
 
-def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm():
-    from sitl.flight_test import free_instance
-    instance = free_instance("px4")
+def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm(sitl_instances):
+    instance = sitl_instances.free("px4")
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--fast",
                              "--instance", str(instance), "--monitor-port", "0", "--no-log"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

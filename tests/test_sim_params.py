@@ -257,16 +257,15 @@ def test_battery_faults_change_capacity_sag_and_voltage():
     (["--param", "SIM_WIND_SPD"], "expected NAME=VALUE"),
     (["--scenario", "BAD"], "BAD:2: unknown parameter 'SIM_MOT5_FAIL'; similar: SIM_MOT4_FAIL"),
 ])
-def test_sitl_run_refuses_bad_parameters_and_scenarios_before_flying(tmp_path, extra, message):
+def test_sitl_run_refuses_bad_parameters_and_scenarios_before_flying(tmp_path, extra, message, sitl_instances):
     import subprocess
     import sys
 
-    from sitl.flight_test import free_instance
     bad = tmp_path / "bad.txt"
     bad.write_text("1 SIM_MOT1_FAIL=1\n2 SIM_MOT5_FAIL=1\n")
     args = [str(bad) if a == "BAD" else a for a in extra]
     out = subprocess.run([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
-                          "--instance", str(free_instance("ardupilot")), "--log-dir", str(tmp_path / "runs"), *args],
+                          "--instance", str(sitl_instances.free("ardupilot")), "--log-dir", str(tmp_path / "runs"), *args],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert message.replace("BAD", str(bad)) in out.stderr

@@ -19,15 +19,14 @@ import pytest
 
 from mavlink_bridge.fake_px4 import FakePx4, hover_mission
 from sitl.airframe import load_airframe, resolve_airframe_path
-from sitl.flight_test import free_instance
 
 ROOT = Path(__file__).resolve().parent.parent
 STOP_BOUND_S = 5.0           # the requirement is 1 s; a loaded CI machine adds interpreter teardown
 
 
 class Daemon:
-    def __init__(self, *extra: str, env=None, airframe="quad_x"):
-        self.instance = free_instance("px4")
+    def __init__(self, instance: int, *extra: str, env=None, airframe="quad_x"):
+        self.instance = instance
         self.port = 4560 + self.instance
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl.cli", "run", "--airframe", airframe, "--instance", str(self.instance),
@@ -62,19 +61,36 @@ class Daemon:
         return latency
 
 
+@pytest.fixture
+def start_daemon(sitl_instances):
+    """Factory of Daemons on instances this test holds; whatever a failed test leaves running is
+    killed at teardown."""
+    started: list[Daemon] = []
+
+    def start(*extra: str, env=None, airframe="quad_x") -> Daemon:
+        started.append(Daemon(sitl_instances.free("px4"), *extra, env=env, airframe=airframe))
+        return started[-1]
+
+    yield start
+    for d in started:
+        if d.proc.poll() is None:
+            d.proc.kill()
+            d.proc.communicate()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_stop_during_start_up_exits_cleanly(sig):
-    d = Daemon("--fast")
+def test_a_stop_during_start_up_exits_cleanly(sig, start_daemon):
+    d = start_daemon("--fast")
     time.sleep(1.0)                       # importing numpy/numba, loading or compiling the kernel
     assert d.proc.poll() is None
     d.stop(sig, "start-up", codes=(0, 128 + sig))      # 128 + sig: still importing, before main()
 
 
-def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path):
+def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path, start_daemon):
     """An empty numba cache: the tricopter's switching kernel compiles for tens of seconds before any
     port opens."""
     # NUMBA_CACHE_DIR too: sitl set it in this process's environment, which the daemon inherits
-    d = Daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "numba")},
+    d = start_daemon("--fast", env={"XDG_CACHE_HOME": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "numba")},
                airframe="tricopter")
     d.read_until(b"compiling plant")            # sitl/compile_notice.py: the plant's step is compiling now
     d.stop(signal.SIGTERM, "cold numba compile")
@@ -83,14 +99,14 @@ def test_a_stop_during_a_cold_compile_exits_cleanly(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_stop_while_waiting_for_px4_to_connect(sig):
-    d = Daemon("--fast")
+def test_a_stop_while_waiting_for_px4_to_connect(sig, start_daemon):
+    d = start_daemon("--fast")
     d.read_until(b"listening on")
     d.stop(sig, "waiting for a connection")
 
 
-def test_a_stop_in_the_lockstep_wait_for_a_silent_px4():
-    d = Daemon("--fast")
+def test_a_stop_in_the_lockstep_wait_for_a_silent_px4(start_daemon):
+    d = start_daemon("--fast")
     d.read_until(b"listening on")
     with socket.create_connection(("127.0.0.1", d.port)):     # connects, never answers a sensor frame
         time.sleep(1.0)
@@ -98,8 +114,8 @@ def test_a_stop_in_the_lockstep_wait_for_a_silent_px4():
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_stop_in_the_pacing_sleep_of_the_slowest_speed(sig):
-    d = Daemon("--speed", "0.01")
+def test_a_stop_in_the_pacing_sleep_of_the_slowest_speed(sig, start_daemon):
+    d = start_daemon("--speed", "0.01")
     d.read_until(b"at 0.01x real time")
     fake = FakePx4(load_airframe(resolve_airframe_path("quad_x")), hover_mission(1.0, 1.0), port=d.port)
     flying = threading.Thread(target=lambda: _ignore_errors(fake.run, 60.0), daemon=True)
