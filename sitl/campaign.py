@@ -210,7 +210,10 @@ def load_campaign(path) -> Campaign:
     for key in doc:
         if key not in known:
             raise _err(path, key, f"unknown section; expected {sorted(known)}")
-    c = doc.get("campaign", {})
+    if "campaign" not in doc:               # an empty or wrong file would fly one default run
+        raise _err(path, "campaign", "missing section: expected [campaign] with at least airframes "
+                   "(docs/campaign.md)")
+    c = doc["campaign"]
     seed, name = c.get("seed", 0), c.get("name", path.stem)
     if not isinstance(seed, int) or seed < 0:
         raise _err(path, "campaign.seed", f"expected a whole number >= 0, got {seed!r}")

@@ -82,6 +82,9 @@ def monitor_key(key_file: str | None, env=None) -> bytes | None:
         raise ValueError(f"--monitor-key-file {key_file}: {getattr(e, 'strerror', None) or e}") from None
     if not phrase:
         raise ValueError(f"--monitor-key-file {key_file}: no passphrase on its first line")
+    if not phrase.isprintable():
+        raise ValueError(f"--monitor-key-file {key_file}: its first line holds control characters, "
+                         "not a passphrase (a binary file or a device?)")
     return signing_key(phrase)
 
 

@@ -90,6 +90,13 @@ def test_a_bad_campaign_file_names_the_key_and_what_was_expected(tmp_path, chang
     assert str(path) in text and bad.split("=")[0].strip().strip('"') in text, text
 
 
+def test_an_empty_campaign_file_is_refused_not_flown_with_defaults(tmp_path):
+    path = write(tmp_path, "")
+    with pytest.raises(CampaignError, match=r"campaign: missing section: expected \[campaign\]") as e:
+        load_campaign(path)
+    assert str(path) in str(e.value)
+
+
 def test_metrics_of_a_known_trajectory():
     """A made-up truth: rest, climb to 2 m, hold 1 s 0.3 m off, a 4 m square at 2 m with the far side
     0.2 m wide, back, land 0.5 m east of the start; 12 V at 10 A throughout."""

@@ -145,7 +145,7 @@ def test_key_sources_and_the_non_loopback_rule(tmp_path):
     assert monitor_key(None, env={}) is None
     (tmp_path / "empty").write_text("\n")
     for bad, text in ((tmp_path / "missing", "No such file"), (tmp_path / "empty", "no passphrase"),
-                      (tmp_path, "Is a directory")):
+                      (tmp_path, "Is a directory"), ("/dev/zero", "control characters")):
         with pytest.raises(ValueError, match=text) as e:
             monitor_key(str(bad), env={})
         assert str(bad) in str(e.value)
