@@ -1,5 +1,5 @@
 """`sitl campaign`: parameters drawn from the file and seed alone, metrics against a known truth,
-8 stand-in flights on a LocalCluster of 2 workers and again on a real `dask scheduler` with two
+4 stand-in flights on a LocalCluster of 2 workers and again on a real `dask scheduler` with two
 `dask worker` processes over TCP on 127.0.0.1 (bit-for-bit the same truth logs), --resume, and the
 runs that hang or crash recorded with their logs and retried once."""
 from __future__ import annotations
@@ -48,6 +48,11 @@ SIM_WIND_DIR = {choice = [0, 90, 180, 270]}
 "scale:body.inertia_diag_kg_m2" = {normal = [1.0, 0.05]}
 "body.mass_kg" = {uniform = [1.4, 1.6]}
 """
+
+
+# what the Dask test flies: 2 wind speeds x 2 Monte Carlo draws (the 8 of CAMPAIGN cost a minute more
+# of the suite and test nothing the 4 do not)
+FLOWN = CAMPAIGN.replace("runs = 4", "runs = 2")
 
 
 def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
@@ -169,20 +174,20 @@ def dask_cluster(tmp_path_factory):
 
 
 def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth_bit_for_bit(tmp_path, dask_cluster):
-    campaign = load_campaign(write(tmp_path, CAMPAIGN))
+    campaign = load_campaign(write(tmp_path, FLOWN))
     local = run_campaign(campaign, tmp_path / "local", workers=2, progress=False, log=lambda s: None)
     remote = run_campaign(campaign, tmp_path / "tcp", scheduler=dask_cluster, progress=False, report=False,
                           log=lambda s: None)
     for rows, out in ((local, tmp_path / "local"), (remote, tmp_path / "tcp")):
-        assert len(rows) == 8 and [r["run_id"] for r in rows] == [r.run_id for r in campaign.runs]
+        assert len(rows) == 4 and [r["run_id"] for r in rows] == [r.run_id for r in campaign.runs]
         assert all(r["outcome"] == "passed" for r in rows), [(r["run_id"], r["reason"]) for r in rows]
         assert all(r["attempts"] == 1 for r in rows)
         for r in rows:                   # the stand-in flew the standard flight's shape on the plant's truth
             assert 0 <= r["hold_error_m"] < 0.6 and r["path_error_m"] < 1.0 and r["landing_error_m"] < 0.5
             assert r["energy_used_wh"] > 0 and 10.0 < r["min_battery_v"] < 16.9 and r["sim_time_s"] > 5
         table = (out / "results.csv").read_text().splitlines()
-        assert len(table) == 9 and table[0].startswith("run_id,airframe,seed,outcome")
-        assert len((out / "results.jsonl").read_text().splitlines()) == 8
+        assert len(table) == 5 and table[0].startswith("run_id,airframe,seed,outcome")
+        assert len((out / "results.jsonl").read_text().splitlines()) == 4
         assert all((out / "runs" / r["run_id"] / "attempt-1" / "autopilot" / "fake_px4.log").exists() for r in rows)
     # the report (the local campaign's; figures take time, so only once)
     assert (tmp_path / "local" / "report" / "distributions.png").stat().st_size > 10_000
@@ -190,22 +195,22 @@ def test_campaign_on_a_local_cluster_and_on_a_tcp_scheduler_gives_the_same_truth
     assert list((tmp_path / "local" / "report").glob("worst-*/trajectory.png"))
     # reproducible: same file and seed, other cluster, other instances and workers: the same truth
     a, b = _truths(tmp_path / "local"), _truths(tmp_path / "tcp")
-    assert len(a) == 8 and a == b
+    assert len(a) == 4 and a == b
     # and the conditions really changed the flights
-    assert len(set(a.values())) == 8
+    assert len(set(a.values())) == 4
     # --resume: the runs already done are skipped, the missing ones flown again, identically
     lines = (tmp_path / "local" / "results.jsonl").read_text().splitlines()
-    (tmp_path / "local" / "results.jsonl").write_text("\n".join(lines[:7]) + "\n")
-    flown = {r["run_id"] for r in map(json.loads, lines[7:])}
+    (tmp_path / "local" / "results.jsonl").write_text("\n".join(lines[:3]) + "\n")
+    flown = {r["run_id"] for r in map(json.loads, lines[3:])}
     before = {k: (tmp_path / "local" / "runs" / k / "attempt-1" / "truth.csv").stat().st_mtime_ns for k in a}
     again = run_campaign(campaign, tmp_path / "local", workers=2, resume=True, progress=False, report=False,
                          log=lambda s: None)
-    assert len(again) == 8
+    assert len(again) == 4
     after = {k: (tmp_path / "local" / "runs" / k / "attempt-1" / "truth.csv").stat().st_mtime_ns for k in a}
     assert {k for k in a if after[k] != before[k]} == flown
     assert _truths(tmp_path / "local") == b
     with pytest.raises(CampaignError, match="differs"):
-        other = load_campaign(write(tmp_path, CAMPAIGN.replace("seed = 11", "seed = 5"), "other.toml"))
+        other = load_campaign(write(tmp_path, FLOWN.replace("seed = 11", "seed = 5"), "other.toml"))
         run_campaign(other, tmp_path / "local", workers=2, resume=True, progress=False, log=lambda s: None)
 
 
