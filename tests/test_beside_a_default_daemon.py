@@ -12,7 +12,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from sitl.instances import port_is_free, reserve
+
+# side by side (pytest -n 2 --dist loadgroup): the files that use the default ports run on one worker
+pytestmark = pytest.mark.xdist_group("default_ports")
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}

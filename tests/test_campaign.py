@@ -18,6 +18,9 @@ import pytest
 from sitl.campaign import CampaignError, load_campaign, run_campaign, truth_metrics
 from sitl.flight_test import PROJECT
 
+# side by side (pytest -n 2 --dist loadgroup): one worker, one Dask cluster (a module fixture)
+pytestmark = pytest.mark.xdist_group("campaign")
+
 CAMPAIGN = """
 [campaign]
 name = "ci"

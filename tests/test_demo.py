@@ -9,9 +9,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from mavlink_bridge.fake_px4 import Waypoint
 from mavlink_bridge.monitor import default_port
 from sitl.daemon import run_demo
+
+# side by side (pytest -n 2 --dist loadgroup): the files that use the default ports run on one worker
+pytestmark = pytest.mark.xdist_group("default_ports")
 
 ROOT = Path(__file__).resolve().parent.parent
 
