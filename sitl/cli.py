@@ -171,9 +171,11 @@ def add_bench(sub) -> None:
     real = p.add_argument_group("real autopilots, their built-in physics against sitl run (docs/performance.md)")
     real.add_argument("--px4-build", type=options.nonempty, metavar="DIR", help="PX4 SITL build (build/px4_sitl_default)")
     real.add_argument("--arducopter", type=options.nonempty, metavar="BIN", help="ArduCopter SITL binary (build/sitl/bin/arducopter)")
-    real.add_argument("--sim-rate", type=int, action="append", metavar="HZ",
+    real.add_argument("--sim-rate", type=options.ranged_int(50, 10000, "a physics rate in Hz"), action="append",
+                      metavar="HZ",
                       help="ArduCopter SIM_RATE_HZ, both sides (repeatable; default 1200)")
-    real.add_argument("--window", type=float, default=10.0, help="wall seconds per speed measurement (default 10)")
+    real.add_argument("--window", type=options.ranged_float(1.0, 3600.0, "seconds"), default=10.0,
+                      help="wall seconds per speed measurement (default 10)")
     p.set_defaults(func=cmd_bench)
 
 

@@ -28,12 +28,10 @@ NUMBERS = ["-1", "0", "-0.0", "1e309", "99999999999999999999", "nan", "inf", "-i
 PATHS = ["", "{}", "{}/latin1-\udcff.toml", "/dev/zero", "{}/missing.toml", "{}/latin1.toml", "-1", "nan"]
 ACCEPTED_RUN_WAIT_S = 0.3
 # options whose nonsense a program may accept and run with: only fuzzed where the run is stopped
-RUNS_IF_ACCEPTED = {"demo": {"--log-dir", "--monitor-host"},
-                    # a real-autopilot bench's window and rates: any positive value runs the whole bench
-                    "bench": {"--window", "--sim-rate"}}
+RUNS_IF_ACCEPTED = {"demo": {"--log-dir", "--monitor-host"}}
 BASE = {"run": ["--airframe", "quad_x", "--monitor-port", "0", "--fast"],
         "demo": ["--airframe", "quad_x", "--monitor-port", "0", "--no-log", "--fast"],
-        "trim": [], "bench": ["--no-lockstep"], "thrust-stand": [], "params": [], "plot": ["{}"],
+        "trim": [], "bench": ["--no-lockstep", "--airframe=quad_x", "--seconds=0.01"], "thrust-stand": [], "params": [], "plot": ["{}"],
         "px4-airframe": [], "ardupilot-params": ["--check"], "airframe check": ["quad_x"],
         # options as --name=value, so that a fuzzed positional keeps them (and _without drops them)
         "campaign": [],
