@@ -417,4 +417,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    # imports done: from here a stop signal raises SystemExit(128 + signal), which each command
+    # handles (sitl run replaces it with its own handlers; a campaign stops its flights)
+    for _sig in (_signal.SIGINT, _signal.SIGTERM):
+        _signal.signal(_sig, lambda signum, frame: sys.exit(128 + signum))
     exit_now(main())

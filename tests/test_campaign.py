@@ -292,7 +292,7 @@ def test_ctrl_c_stops_the_campaign_and_every_flight_it_started(tmp_path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, output
-    assert "interrupted: 2 runs not finished" in output
+    assert "interrupted: 2 runs not finished" in output, output
     end = time.monotonic() + 20
     while _processes_mentioning(str(out)) and time.monotonic() < end:
         time.sleep(0.5)
