@@ -27,8 +27,8 @@ from pathlib import Path
 
 from mavlink_bridge.autopilot_client import AutopilotClient, AutopilotError
 from sitl.flight_test import ARDUPILOT_HOME, PROJECT, Px4Sitl, SimDaemon, _Managed
+from sitl.instances import reserve
 
-INSTANCE = 57                      # away from the default ports of a user's own runs
 HOVER_ALTITUDE_M = 5.0
 PX4_SIH_AUTOSTART = "10040"        # sihsim_quadx
 AIRFRAMES = ("quad_x", "tricopter")
@@ -96,15 +96,15 @@ class _ArduCopter(_Managed):
 
     log_name = "arducopter.log"
 
-    def __init__(self, binary: Path, model: str, speedup: float, rate_hz: int, param_files=()):
+    def __init__(self, binary: Path, model: str, speedup: float, rate_hz: int, instance: int, param_files=()):
         defaults = binary.resolve().parents[3] / "Tools" / "autotest" / "default_params" / "copter.parm"
         if not defaults.exists():
             raise FileNotFoundError(f"{defaults} (expected beside the arducopter build)")
         self.workdir = Path(tempfile.mkdtemp(prefix="bench-arducopter-"))
         rate_file = self.workdir / "rate.parm"
         rate_file.write_text(f"SIM_RATE_HZ {rate_hz}\n")
-        self.gcs_port = 14550 + 10 * INSTANCE
-        self.argv = [binary, "--model", model, "--speedup", speedup, "-I", INSTANCE, "-w",
+        self.gcs_port = 14550 + 10 * instance
+        self.argv = [binary, "--model", model, "--speedup", speedup, "-I", instance, "-w",
                      "--home", ",".join(str(h) for h in ARDUPILOT_HOME),
                      "--defaults", ",".join(str(f) for f in (defaults, *param_files, rate_file)),
                      "--serial0", f"udpclient:127.0.0.1:{self.gcs_port}"]
@@ -120,19 +120,21 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
                      log=print) -> list[Row]:
     binary = Path(binary)
     rows = []
-    for rate in rates:
-        log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate}")
-        with _ArduCopter(binary, "quad", speedup, rate):
-            rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(
-                f"udpin:127.0.0.1:{14550 + 10 * INSTANCE}", window_s, log)))
-        for airframe in airframes:
-            log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
-            params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
-            with SimDaemon(airframe, "ardupilot", INSTANCE) as daemon:
-                with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, [params]):
-                    idle, hover = _measure(f"udpin:127.0.0.1:{14550 + 10 * INSTANCE}", window_s, log)
-                daemon._process.stop()
-                rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
+    with reserve("ardupilot") as held:              # an instance no other run on this machine uses
+        n = held.instance
+        gcs = f"udpin:127.0.0.1:{14550 + 10 * n}"
+        for rate in rates:
+            log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate} (instance {n})")
+            with _ArduCopter(binary, "quad", speedup, rate, n):
+                rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log)))
+            for airframe in airframes:
+                log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
+                params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
+                with SimDaemon(airframe, "ardupilot", n) as daemon:
+                    with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, [params]):
+                        idle, hover = _measure(gcs, window_s, log)
+                    daemon._process.stop()
+                    rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
     return rows
 
 
@@ -144,32 +146,33 @@ def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, air
     url = "udpin:127.0.0.1:14550"
     rows = []
     log(f"PX4 SIH (airframe {PX4_SIH_AUTOSTART}), PX4_SIM_SPEED_FACTOR={speed_factor:g}")
-    sih = _Px4Run(build, None, {"PX4_SIMULATOR": "sihsim", "PX4_SYS_AUTOSTART": PX4_SIH_AUTOSTART,
-                                "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"})
-    with sih:
-        rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
-    for airframe in airframes:
-        log(f"PX4 lockstep with sitl run --fast {airframe}")
-        with SimDaemon(airframe, "px4", INSTANCE, extra_args=["--fast"]) as daemon:
-            with _Px4Run(build, airframe, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
-                idle, hover = _measure(url, window_s, log)
-            daemon._process.stop()
-            rows.append(Row("PX4", f"sitl run {airframe}", None, idle, hover, *_daemon_figures(daemon)))
+    with reserve("px4") as held:                    # an instance no other run on this machine uses
+        n = held.instance
+        with _Px4Run(build, None, n, {"PX4_SIMULATOR": "sihsim", "PX4_SYS_AUTOSTART": PX4_SIH_AUTOSTART,
+                                      "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
+            rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
+        for airframe in airframes:
+            log(f"PX4 lockstep with sitl run --fast {airframe} (instance {n})")
+            with SimDaemon(airframe, "px4", n, extra_args=["--fast"]) as daemon:
+                with _Px4Run(build, airframe, n, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
+                    idle, hover = _measure(url, window_s, log)
+                daemon._process.stop()
+                rows.append(Row("PX4", f"sitl run {airframe}", None, idle, hover, *_daemon_figures(daemon)))
     return rows
 
 
 class _Px4Run(Px4Sitl):
     """Px4Sitl for one of our airframes, or (airframe None) for a built-in one chosen by env."""
 
-    def __init__(self, build: Path, airframe: str | None, env: dict[str, str]):
+    def __init__(self, build: Path, airframe: str | None, instance: int, env: dict[str, str]):
         if airframe is not None:
-            super().__init__(build, airframe, INSTANCE, env=env)
+            super().__init__(build, airframe, instance, env=env)
             return
-        self.build_dir, self.instance = build, INSTANCE
+        self.build_dir, self.instance = build, instance
         self.workdir = Path(tempfile.mkdtemp(prefix="bench-px4-"))
         self.env = dict(os.environ, **env)
         self.env.pop("PX4_SIM_MODEL", None)
-        self.argv = [build / "bin" / "px4", "-d", "-i", INSTANCE, "-w", self.workdir, build / "etc"]
+        self.argv = [build / "bin" / "px4", "-d", "-i", instance, "-w", self.workdir, build / "etc"]
 
     def __exit__(self, *exc) -> None:
         super().__exit__(*exc)
