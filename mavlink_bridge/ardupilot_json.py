@@ -33,7 +33,6 @@ import numpy as np
 
 from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
-from sitl.rigid_body import B_GRAVITY
 from sitl.sensors import SensorRanges
 from sitl.types import ActuatorCommands, Truth
 
@@ -316,14 +315,14 @@ class ArduPilotJsonLink:
 
     def publish_plant(self, plant) -> None:
         """Reply to the frame just stepped, straight from the plant's arrays (what Plant.truth()
-        would give, without building it; the daemon loop's path)."""
+        would give, without building it; the daemon loop's path), read through Plant.outputs."""
         if not self._reply_pending:
             return
         ranges = self.sensor_ranges
+        o = plant.outputs
         self._send_reply(ardupilot_wire.write_reply_from_plant(
-            self._out, self._record, plant.time_us, plant.x, plant._accel, plant.params.body[B_GRAVITY],
-            plant._prop_out, plant.n_rotors, plant.drive_state[:, 0], plant.wind_ned, self._rpm_slot, RAD_S_TO_RPM,
-            self.send_rpm, ranges.accel_m_s2, ranges.gyro_rad_s))
+            self._out, self._record, plant.time_us, o.x, o.accel_ned, o.gravity, o.prop, plant.n_rotors, o.rotor_speed,
+            o.wind_ned, self._rpm_slot, RAD_S_TO_RPM, self.send_rpm, ranges.accel_m_s2, ranges.gyro_rad_s))
 
     def _send_reply(self, length: int) -> None:
         if length < 0:

@@ -10,6 +10,7 @@ in the static equilibrium of its landing gear, so it stays put until the rotors 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import fsolve
@@ -74,6 +75,45 @@ def ground_equilibrium(params: KernelParams, n_state: int) -> np.ndarray:
     if ok != 1 or np.max(np.abs(residual(v))) > 1e-8:
         raise ValueError(f"landing gear has no static equilibrium ({msg}); check landing_gear.contact_points_m")
     return state(v)
+
+
+class PlantOutputs(NamedTuple):
+    """What the plant's step writes in place, for a link that encodes straight from the arrays
+    instead of building a Truth per step (``Plant.outputs``). Read-only by contract: the plant
+    writes them, nobody else may. Valid after a step (at t = 0, after a reset, ``diag`` is not yet
+    written; Plant.truth() covers that case).
+
+    x            the state: rigid body (sitl.rigid_body layout: POS, VEL, QUAT not normalised, RATE),
+                 then angle and rate of each servo
+    accel_ned    mean kinematic acceleration of the CoG over the last step, NED m/s^2
+    rotor_speed  each rotor's speed, rad/s (a strided view of the drive state)
+    prop         propulsion outputs (propulsion.py layout): each rotor's mean acceleration, then battery
+                 voltage V, current A, state of charge, consumed mAh (from index n_rotors), then each
+                 ESC's DC current A
+    wind_ned     the wind of the step, NED m/s
+    diag         kernel.D_RHO air density kg/m^3, kernel.D_CONTACTS feet in contact (end of the step)
+    gravity      the gravity the step used, m/s^2, NED down
+    """
+
+    x: np.ndarray
+    accel_ned: np.ndarray
+    rotor_speed: np.ndarray
+    prop: np.ndarray
+    wind_ned: np.ndarray
+    diag: np.ndarray
+    gravity: float
+
+
+def plant_outputs(plant: "Plant") -> PlantOutputs:
+    """Plant.outputs: one view, rebuilt only when the plant has replaced one of its arrays (reset,
+    a refused step, set_wind replace x, the drive state or the wind)."""
+    view = plant.__dict__.get("_outputs_view")
+    if view is None or view.x is not plant.x or view.wind_ned is not plant.wind_ned \
+            or view.rotor_speed.base is not plant.drive_state:
+        view = PlantOutputs(plant.x, plant._accel, plant.drive_state[:, 0], plant._prop_out, plant.wind_ned,
+                            plant._diag, float(plant.params.body[B_GRAVITY]))
+        plant._outputs_view = view
+    return view
 
 
 class Plant:
@@ -217,6 +257,8 @@ class Plant:
 
     def _refresh_outputs(self) -> None:
         dcm_body_to_ned(self.x[QUAT:QUAT + 4], self._dcm)     # read by truth() only, within the call
+
+    outputs = property(plant_outputs, doc="The step's outputs in place (PlantOutputs; no copy, no Truth).")
 
     @property
     def thrusts_n(self) -> np.ndarray:
