@@ -25,6 +25,8 @@ import math
 import numpy as np
 from numba import njit
 
+from sitl.rotations import specific_force_frd, unit_quaternion
+
 # one flat record of what the reply carries (filled from a Truth or straight from the plant's arrays)
 R_GYRO, R_ACCEL, R_POS, R_QUAT, R_VEL, R_WIND, R_VOLT, R_CURR, R_RPM = 0, 3, 6, 9, 13, 16, 19, 20, 21
 RPM_CHANNELS = 4
@@ -196,25 +198,13 @@ def gather_plant(rec, x, accel_ned, gravity, prop_out, n_rotors, rotor_speed, wi
     plant's DCM), battery voltage and current prop_out[n], prop_out[n + 1], rpm by SERVO slot
     (rpm_slot[k] = slot of rotor k, or -1). Rigid state layout: sitl.rigid_body (POS 0, VEL 3,
     QUAT 6, RATE 10)."""
-    w, qx, qy, qz = x[6], x[7], x[8], x[9]
-    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
-    for i in range(4):
-        rec[R_QUAT + i] = x[6 + i] / norm
+    unit_quaternion(x, rec, R_QUAT)
     for i in range(3):
         rec[R_POS + i] = x[i]
         rec[R_VEL + i] = x[3 + i]
         rec[R_GYRO + i] = x[10 + i]
         rec[R_WIND + i] = wind[i]
-    a0 = accel_ned[0]
-    a1 = accel_ned[1]
-    a2 = accel_ned[2] - gravity
-    # R^T (a - g): the columns of the body->NED matrix (sitl.rotations.dcm_body_to_ned)
-    rec[R_ACCEL] = (w * w + qx * qx - qy * qy - qz * qz) * a0 + 2.0 * (qx * qy + w * qz) * a1 \
-        + 2.0 * (qx * qz - w * qy) * a2
-    rec[R_ACCEL + 1] = 2.0 * (qx * qy - w * qz) * a0 + (w * w - qx * qx + qy * qy - qz * qz) * a1 \
-        + 2.0 * (qy * qz + w * qx) * a2
-    rec[R_ACCEL + 2] = 2.0 * (qx * qz + w * qy) * a0 + 2.0 * (qy * qz - w * qx) * a1 \
-        + (w * w - qx * qx - qy * qy + qz * qz) * a2
+    specific_force_frd(x, accel_ned, gravity, rec, R_ACCEL)
     rec[R_VOLT] = prop_out[n_rotors]
     rec[R_CURR] = prop_out[n_rotors + 1]
     for k in range(RPM_CHANNELS):

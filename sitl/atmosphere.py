@@ -21,6 +21,7 @@ def isa(altitude_m):
     return t, p, p / (GAS_CONSTANT_J_KG_K * t)
 
 
-def pressure_altitude_m(pressure_pa: float) -> float:
+@njit(cache=True, _nrt=False, error_model="numpy")
+def pressure_altitude_m(pressure_pa):
     """Inverse of the ISA pressure law (what a barometric altimeter computes)."""
     return (SEA_LEVEL_TEMPERATURE_K / LAPSE_RATE_K_M) * (1.0 - (pressure_pa / SEA_LEVEL_PRESSURE_PA) ** (1.0 / _EXPONENT))

@@ -63,3 +63,29 @@ def quaternion_multiply(a, b) -> np.ndarray:
     w2, x2, y2, z2 = b
     return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+@njit(cache=True)
+def specific_force_frd(x, accel_ned, gravity, out, at):
+    """out[at:at+3] = R^T (a - g), what an ideal accelerometer reads, with R the body->NED matrix
+    (dcm_body_to_ned) of the quaternion x[6:10] of a rigid state (rigid_body.py layout) as it is,
+    unnormalised, like the plant's own DCM; g = (0, 0, gravity) NED."""
+    w, qx, qy, qz = x[6], x[7], x[8], x[9]
+    a0 = accel_ned[0]
+    a1 = accel_ned[1]
+    a2 = accel_ned[2] - gravity
+    out[at] = (w * w + qx * qx - qy * qy - qz * qz) * a0 + 2.0 * (qx * qy + w * qz) * a1 \
+        + 2.0 * (qx * qz - w * qy) * a2
+    out[at + 1] = 2.0 * (qx * qy - w * qz) * a0 + (w * w - qx * qx + qy * qy - qz * qz) * a1 \
+        + 2.0 * (qy * qz + w * qx) * a2
+    out[at + 2] = 2.0 * (qx * qz + w * qy) * a0 + 2.0 * (qy * qz - w * qx) * a1 \
+        + (w * w - qx * qx - qy * qy + qz * qz) * a2
+
+
+@njit(cache=True)
+def unit_quaternion(x, out, at):
+    """out[at:at+4] = the quaternion x[6:10] of a rigid state divided by its norm."""
+    w, qx, qy, qz = x[6], x[7], x[8], x[9]
+    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    for i in range(4):
+        out[at + i] = x[6 + i] / norm
