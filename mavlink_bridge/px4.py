@@ -46,7 +46,6 @@ import math
 import os
 import select
 import socket
-import struct
 import time
 from dataclasses import dataclass, field, replace
 
@@ -58,7 +57,9 @@ import numpy as np  # noqa: E402
 from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
-from sitl.sensors import (HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG, Home, MapProjection, SensorConfig,  # noqa: E402
+from sitl.kernel import D_RHO  # noqa: E402
+from sitl.sensors import (G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_SIZE, G_VEL,  # noqa: E402
+                          HAS_ACCEL, HAS_BARO, HAS_FIX, HAS_GYRO, HAS_MAG, GpsFix, Home, MapProjection, SensorConfig,
                           SensorRanges, SensorSample, SensorSuite)
 from sitl.types import ActuatorCommands, Truth  # noqa: E402
 
@@ -80,6 +81,11 @@ _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_ve
             "specific_force_frd_m_s2", "acceleration_ned_m_s2", "wind_ned_m_s")
 
 
+def _not_finite(truth: Truth) -> str:
+    bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
+    return f"plant truth or sensor readings not finite at t = {truth.time_us} us: {bad}"
+
+
 def _i(value: float, lo: int, hi: int) -> int:
     """Round and clamp to an integer field's range (never raises on a large value)."""
     r = round(value)
@@ -87,9 +93,9 @@ def _i(value: float, lo: int, hi: int) -> int:
 
 
 class Encoder:
-    """MAVLink 2 framing of what the link sends (``px4_wire``): the per-step messages are packed by
-    compiled code straight into ``out``, the others (HIL_GPS) from a ``struct`` payload; byte for
-    byte what pymavlink packs (the tests compare), at a fraction of its cost."""
+    """MAVLink 2 framing of what the link sends every step (``px4_wire``), packed by compiled code
+    straight into ``out``; byte for byte what pymavlink packs (the tests compare), at a fraction of
+    its cost. ``Px4Link.publish_plant`` packs a whole step in one call (px4_wire.frames_from_plant)."""
 
     def __init__(self, sysid: int = SIM_SYSID, compid: int = SIM_COMPID):
         self.sysid, self.compid = sysid, compid
@@ -101,25 +107,19 @@ class Encoder:
         seq, self.seq = self.seq, (self.seq + 1) & 0xFF
         return seq
 
-    def frame_into(self, pos: int, msg_class, payload: bytes) -> int:
-        """Frame a packed payload at out[pos:]; returns the end position."""
-        n = len(payload)
-        self._payload[:n] = np.frombuffer(payload, np.uint8)
-        return px4_wire.write_frame(self.out, pos, self._payload, n, self._next_seq(), self.sysid, self.compid,
-                                    msg_class.id, msg_class.crc_extra)
-
     def hil_sensor_into(self, pos: int, time_usec: int, sample: SensorSample) -> int:
         return px4_wire.encode_hil_sensor(self.out, pos, self._payload, self._next_seq(), self.sysid, self.compid,
                                           time_usec, sample.values, sample.has)
+
+    def hil_gps_into(self, pos: int, utc_usec: int, fix: np.ndarray) -> int:
+        return px4_wire.encode_hil_gps(self.out, pos, self._payload, self._next_seq(), self.sysid, self.compid,
+                                       utc_usec, fix)
 
     def hil_state_quaternion_into(self, pos: int, time_usec: int, truth: Truth, origin: np.ndarray) -> int:
         return px4_wire.encode_hil_state_quaternion(
             self.out, pos, self._payload, self._next_seq(), self.sysid, self.compid, time_usec,
             truth.position_ned_m, truth.velocity_ned_m_s, truth.quaternion_wxyz, truth.angular_velocity_frd_rad_s,
             truth.acceleration_ned_m_s2, truth.wind_ned_m_s, truth.air_density_kg_m3, origin)
-
-
-_HIL_GPS = struct.Struct("<QiiiHHHhhhHBBBH")
 
 
 def projection_origin(projection: MapProjection, home: Home) -> np.ndarray:
@@ -133,21 +133,19 @@ def pack_hil_sensor(enc: Encoder, time_usec: int, s: SensorSample) -> bytes:
     return enc.out[:enc.hil_sensor_into(0, time_usec, s)].tobytes()
 
 
-def hil_gps_payload(utc_usec: int, fix) -> bytes:
+def gps_record(fix: GpsFix) -> np.ndarray:
+    """A GpsFix as the compiled encoder's record (sitl.sensors G_* layout)."""
+    record = np.zeros(G_SIZE)
+    record[G_LAT], record[G_LON], record[G_ALT] = fix.lat_deg, fix.lon_deg, fix.alt_m
+    record[G_VEL:G_VEL + 3] = fix.velocity_ned_m_s
+    record[G_EPH], record[G_EPV], record[G_SATELLITES], record[G_FIX_TYPE] = fix.eph_m, fix.epv_m, fix.satellites, \
+        fix.fix_type
+    return record
+
+
+def pack_hil_gps(enc: Encoder, utc_usec: int, fix: GpsFix) -> bytes:
     """HIL_GPS (113): degE7, mm, eph/epv in cm (as PX4 reads them, §1.5), cm/s NED, cog in cdeg."""
-    vn, ve, vd = (float(v) for v in fix.velocity_ned_m_s)
-    ground = math.hypot(vn, ve)
-    cog = _i((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
-    return _HIL_GPS.pack(
-        utc_usec, _i(fix.lat_deg * 1e7, -900000000, 900000000),
-        _i(fix.lon_deg * 1e7, -1800000000, 1800000000), _i(fix.alt_m * 1000.0, -2**31, 2**31 - 1),
-        _i(fix.eph_m * 100.0, 0, 65534), _i(fix.epv_m * 100.0, 0, 65534), _i(ground * 100.0, 0, 65534),
-        _i(vn * 100.0, -32768, 32767), _i(ve * 100.0, -32768, 32767), _i(vd * 100.0, -32768, 32767),
-        cog, fix.fix_type, fix.satellites, 0, 0)
-
-
-def pack_hil_gps(enc: Encoder, utc_usec: int, fix) -> bytes:
-    return enc.out[:enc.frame_into(0, mavlink.MAVLink_hil_gps_message, hil_gps_payload(utc_usec, fix))].tobytes()
+    return enc.out[:enc.hil_gps_into(0, utc_usec, gps_record(fix))].tobytes()
 
 
 def pack_hil_state_quaternion(enc: Encoder, time_usec: int, truth: Truth, projection: MapProjection,
@@ -205,23 +203,28 @@ class BatteryReporter:
         self.next_us = 0
         self.sent = 0
 
-    def pack(self, truth: Truth) -> bytes:
-        cell_mv = _i(truth.battery_voltage_v / self.cells * 1000.0, 0, 65534)
+    def pack(self, voltage_v: float, current_a: float, soc: float, consumed_mah: float) -> bytes:
+        cell_mv = _i(voltage_v / self.cells * 1000.0, 0, 65534)
         voltages = [cell_mv] * self.cells + [65535] * (10 - self.cells)
         return mavlink.MAVLink_battery_status_message(
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
-            _i(truth.battery_current_a * 100.0, -32768, 32767), _i(truth.battery_consumed_mah, 0, 2**31 - 1),
-            -1, _i(truth.battery_soc * 100.0, 0, 100), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
+            _i(current_a * 100.0, -32768, 32767), _i(consumed_mah, 0, 2**31 - 1),
+            -1, _i(soc * 100.0, 0, 100), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
             [0, 0, 0, 0], 0, 0).pack(self.mav)
 
     def publish(self, truth: Truth) -> None:
-        if truth.time_us < self.next_us and truth.time_us >= self.next_us - self.INTERVAL_US:
+        self.publish_battery(truth.time_us, truth.battery_voltage_v, truth.battery_current_a, truth.battery_soc,
+                             truth.battery_consumed_mah)
+
+    def publish_battery(self, time_us: int, voltage_v: float, current_a: float, soc: float, consumed_mah: float) -> None:
+        """At INTERVAL_US of sim time (what publish reads of a Truth; the link's per-step path)."""
+        if time_us < self.next_us and time_us >= self.next_us - self.INTERVAL_US:
             return
-        self.next_us = truth.time_us + self.INTERVAL_US
-        if not (math.isfinite(truth.battery_voltage_v) and math.isfinite(truth.battery_current_a)):
+        self.next_us = time_us + self.INTERVAL_US
+        if not (math.isfinite(voltage_v) and math.isfinite(current_a)):
             return
         try:
-            self.sock.sendto(self.pack(truth), self.peer)
+            self.sock.sendto(self.pack(voltage_v, current_a, soc, consumed_mah), self.peer)
             self.sent += 1
         except OSError:
             pass                          # PX4 not (yet) listening
@@ -444,7 +447,13 @@ class Px4Link:
         v = np.zeros(3)
         px4_wire.encode_hil_state_quaternion(self._enc.out, 0, self._enc._payload, 0, 1, 1, 1, v, v,
                                              np.array([1.0, 0.0, 0.0, 0.0]), v, v, v, 1.2, self._projection_origin)
-        self._enc.frame_into(0, mavlink.MAVLink_hil_gps_message, bytes(_HIL_GPS.size))
+        self._enc.hil_gps_into(0, 1, np.zeros(G_SIZE))
+        x = np.zeros(13 + 2 * len(self.airframe.servos))     # the plant's state: its array types
+        x[6] = 1.0
+        px4_wire.frames_from_plant(self._enc.out, self._enc._payload, 0, 1, 1, 4000, 4000, 0, True, x, v.copy(), 9.8,
+                                   0.0, v.copy(), 1.2, self._projection_origin, self.sensors.inputs,
+                                   *self.sensors.records())
+        self.sensors.reset()
         self._enc.seq = 0
 
     # -- AutopilotLink -------------------------------------------------------------------------
@@ -459,37 +468,79 @@ class Px4Link:
         return not self._lockstep
 
     def publish(self, truth: Truth) -> None:
+        """One step's frames from a Truth (the reference path: SensorSuite.sample, the same sensor
+        model as publish_plant's)."""
         if not self._connected:
             return
         if self.battery is not None:
             self.battery.publish(truth)
-        if self._origin_us is None:
-            self._origin_us = truth.time_us - self._first_px4_time_us
-        t = truth.time_us - self._origin_us
-        if t <= self._sent_time_us:
-            raise ValueError(f"PX4 time must increase: {t} us after {self._sent_time_us} us")
+        t = self._px4_time(truth.time_us)
         sample = self.sensors.sample(truth)
         # The plant refuses a non-finite step (PlantDiverged); still, PX4 must never get a NaN:
-        # one cheap test of what it integrates (the sensor readings and the attitude) per step.
-        if not math.isfinite(sum(sample.values.tolist()) + sum(truth.quaternion_wxyz.tolist())):
-            bad = [k for k in _CHECKED if not np.all(np.isfinite(getattr(truth, k)))]
-            raise ValueError(f"plant truth or sensor readings not finite at t = {truth.time_us} us: {bad}")
+        # one cheap test of what the step read and sends (the same as publish_plant's).
+        if not self.sensors.last_finite():
+            raise ValueError(_not_finite(truth))
         enc = self._enc
         end = enc.hil_sensor_into(0, t, sample)
-        self.stats.sensor_messages += 1
         if sample.gps is not None:
-            end = enc.frame_into(end, mavlink.MAVLink_hil_gps_message, hil_gps_payload(
-                self.utc_start_us + sample.gps.time_us - self._origin_us, sample.gps))
-            self.stats.gps_messages += 1
-        if self._state_interval_us > 0 and t >= self._next_state_us:
+            end = enc.hil_gps_into(end, self.utc_start_us + sample.gps.time_us - self._origin_us, gps_record(sample.gps))
+        state_due = self._state_due(t)
+        if state_due:
             end = enc.hil_state_quaternion_into(end, t, truth, self._projection_origin)
-            self.stats.state_messages += 1
+        self._sent(t, end, sample.gps is not None, state_due)
+
+    def publish_plant(self, plant) -> None:
+        """One step's frames straight from the plant's arrays (Plant.outputs) in one compiled call:
+        sensors, HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION when due (px4_wire.frames_from_plant);
+        what publish(plant.truth()) sends, without a Truth (the daemon loop's path)."""
+        if not self._connected:
+            return
+        o = plant.outputs
+        if self.battery is not None:
+            n = plant.n_rotors
+            self.battery.publish_battery(plant.time_us, *o.prop[n:n + 4].tolist())
+        t = self._px4_time(plant.time_us)
+        state_due = self._state_due(t)
+        enc, sensors = self._enc, self.sensors
+        params, state = sensors.records()
+        r = px4_wire.frames_from_plant(enc.out, enc._payload, enc.seq, enc.sysid, enc.compid, plant.time_us, t,
+                                       self.utc_start_us - self._origin_us, state_due, o.x, o.accel_ned, o.gravity,
+                                       plant.home_altitude_m, o.wind_ned, o.diag[D_RHO], self._projection_origin,
+                                       sensors.inputs, params, state)
+        if r < 0:
+            raise ValueError(_not_finite(plant.truth()))
+        result = r >> 16
+        sensors.service(result)
+        gps = bool(result & HAS_FIX)
+        enc.seq = (enc.seq + 1 + gps + state_due) & 0xFF
+        self._sent(t, r & 0xFFFF, gps, state_due)
+
+    def _px4_time(self, plant_time_us: int) -> int:
+        """PX4 time of a plant time: sim time since the session started, increasing (§1.8.1)."""
+        if self._origin_us is None:
+            self._origin_us = plant_time_us - self._first_px4_time_us
+        t = plant_time_us - self._origin_us
+        if t <= self._sent_time_us:
+            raise ValueError(f"PX4 time must increase: {t} us after {self._sent_time_us} us")
+        return t
+
+    def _state_due(self, t: int) -> bool:
+        return self._state_interval_us > 0 and t >= self._next_state_us
+
+    def _sent(self, t: int, end: int, gps: bool, state: bool) -> None:
+        """Count and send the step's frames enc.out[:end]."""
+        stats = self.stats
+        stats.sensor_messages += 1
+        if gps:
+            stats.gps_messages += 1
+        if state:
+            stats.state_messages += 1
             # on the sim clock's grid of the interval, so the states PX4 sees do not depend on the
             # (wall-clock) step at which its SET_MESSAGE_INTERVAL arrived: a stand-in is then bit-for-bit
             # reproducible (docs/campaign.md)
             self._next_state_us = (t // self._state_interval_us + 1) * self._state_interval_us
         self._sent_time_us = t
-        if not self.transport.send(enc.out[:end]):
+        if not self.transport.send(self._enc.out[:end]):
             self._end_session("PX4 closed the connection")
 
     def next_step(self) -> StepRequest | None:

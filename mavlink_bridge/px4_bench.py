@@ -87,6 +87,9 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
         if stats.steps == WARM_UP_STEPS:
             marks.update(t=time.perf_counter(), link=stats.link_s, plant=stats.plant_s,
                          blocked=link.transport.blocked_s, timeouts=link.stats.lockstep_timeouts)
+            on_step.next_due_us = 2 ** 62              # called once: no Truth per step (run_loop)
+
+    on_step.next_due_us = WARM_UP_STEPS * link.step_us
 
     with _pinned(daemon_cpu):
         responder = _partner(["--echo", "0.0"], link.transport.address[1], partner_cpu)

@@ -1,10 +1,12 @@
 """Compiled MAVLink 2 wire format of the messages that cross the PX4 lockstep link every step.
 
-HIL_SENSOR and HIL_STATE_QUATERNION are packed, and HIL_ACTUATOR_CONTROLS frames unpacked, by numba
-functions working on preallocated byte buffers: the interpreter's share of a lockstep round trip was
-most of the daemon's own time per step (issue 4's budget is 50 us), and a compiled path touches far
-less memory between two blocking waits. Everything else (HIL_GPS at 10 Hz, HEARTBEAT, COMMAND_LONG)
-keeps the struct/pymavlink path of ``mavlink_bridge.px4``.
+HIL_SENSOR, HIL_GPS and HIL_STATE_QUATERNION are packed, and HIL_ACTUATOR_CONTROLS frames unpacked, by
+numba functions working on preallocated byte buffers: the interpreter's share of a lockstep round trip
+was most of the daemon's own time per step (issues 4 and 10: 50 us a step with a real PX4), and a
+compiled path touches far less memory between two blocking waits. ``frames_from_plant`` is the whole
+per-step output in one call: the plant's arrays (Plant.outputs) -> the sensor step (sitl.sensors,
+the one sensor model) -> the step's frames. Everything else (HEARTBEAT, COMMAND_LONG) keeps the
+pymavlink path of ``mavlink_bridge.px4``.
 
 Layouts from common.xml in MAVLink 2 wire order (fields by size, so every field is naturally aligned
 in the payload; extensions last; trailing zero bytes dropped, at least one kept), framed with magic
@@ -13,6 +15,7 @@ in the payload; extensions last; trailing zero bytes dropped, at least one kept)
 """
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -21,15 +24,17 @@ from numba import njit
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sitl.sensors import HAS_ACCEL, HAS_BARO, HAS_GYRO, HAS_MAG  # noqa: E402  (SensorSample.has)
+from sitl.sensors import (C_FIX_TIME, G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_VEL,  # noqa: E402
+                          HAS_ACCEL, HAS_BARO, HAS_FIX, HAS_GYRO, HAS_MAG, IN_QUAT, SensorState, gather_sensor_inputs,
+                          readings_finite, reproject, sensor_step)
 
 HEADER_LEN = 10
 MAX_FRAME_LEN = HEADER_LEN + 255 + 2
 SENSOR_ID, SENSOR_CRC = 107, mavlink.MAVLink_hil_sensor_message.crc_extra
 STATE_ID, STATE_CRC = 115, mavlink.MAVLink_hil_state_quaternion_message.crc_extra
+GPS_ID, GPS_CRC = 113, mavlink.MAVLink_hil_gps_message.crc_extra
 CONTROLS_ID, CONTROLS_CRC = 93, mavlink.MAVLink_hil_actuator_controls_message.crc_extra
 CONTROLS_LEN = 81                                 # time_usec Q, flags Q, controls 16f, mode B
-EARTH_RADIUS_M = 6371000.0                        # PX4 lib/geo CONSTANTS_RADIUS_OF_EARTH
 
 # HIL_SENSOR fields_updated groups (PX4 SensorSource); a group counts only with all its bits
 FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG = 0x0007, 0x0038, 0x01C0
@@ -126,21 +131,6 @@ def encode_hil_sensor(out, pos, payload, seq, sysid, compid, time_usec, values, 
 
 
 @njit(cache=True)
-def reproject(lat0_rad, lon0_rad, north_m, east_m):
-    """(lat, lon) in degrees of a local point: PX4's MapProjection::reproject (azimuthal equidistant)."""
-    x = north_m / EARTH_RADIUS_M
-    y = east_m / EARTH_RADIUS_M
-    c = np.hypot(x, y)
-    if c == 0.0:
-        return np.degrees(lat0_rad), np.degrees(lon0_rad)
-    sin_c, cos_c = np.sin(c), np.cos(c)
-    sin_lat0, cos_lat0 = np.sin(lat0_rad), np.cos(lat0_rad)
-    lat = np.arcsin(cos_c * sin_lat0 + x * sin_c * cos_lat0 / c)
-    lon = lon0_rad + np.arctan2(y * sin_c, c * cos_lat0 * cos_c - x * sin_lat0 * sin_c)
-    return np.degrees(lat), np.degrees(lon)
-
-
-@njit(cache=True)
 def encode_hil_state_quaternion(out, pos, payload, seq, sysid, compid, time_usec, position_ned, velocity_ned,
                                 quaternion, rates, acceleration_ned, wind_ned, air_density, origin):
     """HIL_STATE_QUATERNION (115), ground truth: quaternion body->NED, rad/s, lat/lon degE7 by PX4's
@@ -214,3 +204,60 @@ def map_actuators(controls, armed, motor_channels, servo_channels, servo_min, se
         u = min(1.0, max(-1.0, controls[servo_channels[k]])) if armed else 0.0
         servo[k] = servo_min[k] + 0.5 * (u + 1.0) * (servo_max[k] - servo_min[k])
     return bad
+
+
+@njit(cache=True)
+def encode_hil_gps(out, pos, payload, seq, sysid, compid, utc_usec, fix):
+    """HIL_GPS (113) of a fix (sitl.sensors G_* layout): UNIX-epoch time_usec, degE7, alt mm, eph/epv
+    in cm (as PX4 reads them, autopilot-protocols.md §1.5), ground speed and NED velocity cm/s, course
+    over ground cdeg (0..35999), fix type, satellites; id and yaw (extensions) 0."""
+    p64 = payload.view(np.uint64)
+    pi = payload.view(np.int32)
+    pH = payload.view(np.uint16)
+    ph = payload.view(np.int16)
+    p64[0] = utc_usec
+    pi[2] = _clamp_round(fix[G_LAT] * 1e7, -900000000, 900000000)
+    pi[3] = _clamp_round(fix[G_LON] * 1e7, -1800000000, 1800000000)
+    pi[4] = _clamp_round(fix[G_ALT] * 1000.0, -2147483648, 2147483647)
+    vn, ve, vd = fix[G_VEL], fix[G_VEL + 1], fix[G_VEL + 2]
+    pH[10] = _clamp_round(fix[G_EPH] * 100.0, 0, 65534)
+    pH[11] = _clamp_round(fix[G_EPV] * 100.0, 0, 65534)
+    pH[12] = _clamp_round(math.hypot(vn, ve) * 100.0, 0, 65534)
+    ph[13] = _clamp_round(vn * 100.0, -32768, 32767)
+    ph[14] = _clamp_round(ve * 100.0, -32768, 32767)
+    ph[15] = _clamp_round(vd * 100.0, -32768, 32767)
+    pH[16] = _clamp_round((math.degrees(math.atan2(ve, vn)) % 360.0) * 100.0, 0, 35999)
+    payload[34] = np.uint8(fix[G_FIX_TYPE])
+    payload[35] = np.uint8(fix[G_SATELLITES])
+    payload[36] = 0                                # id
+    payload[37] = 0                                # yaw (uint16, unaligned)
+    payload[38] = 0
+    return write_frame(out, pos, payload, 39, seq, sysid, compid, GPS_ID, GPS_CRC)
+
+
+@njit(cache=True)
+def frames_from_plant(out, payload, seq, sysid, compid, plant_time_us, time_usec, utc_offset_us, state_due, x,
+                      accel_ned, gravity, home_alt, wind_ned, air_density, origin, inputs, sensor_params, sensor_state):
+    """One lockstep step's frames from the plant's arrays (Plant.outputs), in one call: the sensor
+    inputs as Plant.truth() computes them, the sensor step (sitl.sensors.sensor_step, advancing the
+    suite's records), then at out[0:] HIL_SENSOR, HIL_GPS when there is a fix (time_usec of the fix
+    plus utc_offset_us) and HIL_STATE_QUATERNION when ``state_due``, numbered seq, seq + 1, ...
+
+    Returns end + (sensor_step's result << 16), or -1 without writing anything when an input, a
+    reading or the fix is not finite (sitl.sensors.readings_finite): PX4 must never get a NaN."""
+    gather_sensor_inputs(x, accel_ned, gravity, home_alt, inputs)
+    result = sensor_step(plant_time_us, inputs, sensor_params, sensor_state)
+    if not readings_finite(inputs, sensor_state, result):
+        return -1
+    state = SensorState(*sensor_state)
+    end = encode_hil_sensor(out, 0, payload, seq & 0xFF, sysid, compid, time_usec, state.values, result & 0xF)
+    seq += 1
+    if result & HAS_FIX:
+        end = encode_hil_gps(out, end, payload, seq & 0xFF, sysid, compid,
+                             utc_offset_us + state.clock[C_FIX_TIME], state.fix)
+        seq += 1
+    if state_due:
+        end = encode_hil_state_quaternion(out, end, payload, seq & 0xFF, sysid, compid, time_usec, x[0:3], x[3:6],
+                                          inputs[IN_QUAT:IN_QUAT + 4], x[10:13], accel_ned, wind_ned, air_density,
+                                          origin)
+    return end + (result << 16)

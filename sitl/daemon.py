@@ -101,7 +101,7 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``).
 
     The per-step path builds no Python object it does not need: a link with ``publish_plant``
-    (ArduPilot) sends straight from the plant's arrays instead of a Truth, and an ``on_step`` with a
+    (PX4, ArduPilot) sends straight from the plant's arrays (Plant.outputs) instead of a Truth, and an ``on_step`` with a
     ``next_due_us`` attribute (sitl.monitoring.Monitoring: the sim time of its next stream, log row,
     scenario event or parameter poll) is called, with a Truth, only from that time on and on the step
     after a reset; any other ``on_step`` every step."""
