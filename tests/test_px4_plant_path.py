@@ -1,0 +1,117 @@
+"""The PX4 link's per-step path (Px4Link.publish_plant: one compiled call from the plant's arrays to
+the frames) against its reference (publish(plant.truth()): SensorSuite.sample and the encoders one by
+one), over real UDP sockets on 127.0.0.1: the same bytes for the same seed, through GPS fixes, state
+frames, block refills and sensor faults; a non-finite reading refused; nothing compiled on the way."""
+from __future__ import annotations
+
+import os
+import socket
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from mavlink_bridge import px4_wire  # noqa: E402
+from mavlink_bridge.px4 import Px4Link  # noqa: E402
+from sitl import sensors  # noqa: E402
+from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
+from sitl.plant import Plant  # noqa: E402
+from sitl.sensors import Home, SensorConfig  # noqa: E402
+from sitl.types import ActuatorCommands  # noqa: E402
+
+STEPS = 1400                  # 5.6 s: 56 GPS fixes, > BLOCK draws of every per-step stream
+
+
+def _receiver() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(5.0)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    return s
+
+
+def _link(airframe, port: int, seed: int) -> Px4Link:
+    # UDP mode: the link talks first, to the port we listen on (PX4's role)
+    return Px4Link(airframe, udp=True, port=port, home=Home(), utc_start_us=1_765_000_000_000_000,
+                   sensor_config=SensorConfig(magnetic_year=2026.9, seed=seed), log=lambda s: None)
+
+
+def _faults(link: Px4Link, k: int) -> None:
+    """The same fault schedule on every link: stuck, off, bias and noise scale, GPS loss and stuck."""
+    f = link.sensors.faults
+    if k == 300:
+        f.gyro.stuck, f.gps.bias, f.baro.noise_scale = True, 3.0, 4.0
+    elif k == 500:
+        f.gyro.stuck, f.mag.off, f.gps.stuck, f.accel.bias = False, True, True, 0.5
+    elif k == 700:
+        f.mag.off, f.gps.stuck, f.gps.off, f.baro.stuck = False, False, True, True
+    elif k == 900:
+        f.gps.off, f.baro.stuck, f.gps.noise_scale, f.accel.noise_scale = False, False, 2.0, 3.0
+
+
+def _fly(name: str, publish: str, seed: int, nan_at: int | None = None) -> list[bytes]:
+    """One plant flown through a take-off and a tilt; every step published by one path."""
+    airframe = load_airframe(resolve_airframe_path(name))
+    plant = Plant(airframe, home_altitude_m=Home().alt_m)
+    plant.warm_up()
+    rx = _receiver()
+    link = _link(airframe, rx.getsockname()[1], seed)
+    compiled = [px4_wire.frames_from_plant, sensors.sensor_step, px4_wire.encode_hil_gps]
+    signatures = [len(f.signatures) for f in compiled]
+    n, m = plant.n_rotors, plant.n_servos
+    sent = []
+    try:
+        plant.reset()
+        link.publish(plant.truth())                             # t = 0: the daemon loop's first frames
+        sent.append(rx.recv(4096))
+        for k in range(STEPS):
+            throttle = np.full(n, 0.75 if k < 600 else 0.55)
+            throttle[0] += 0.05 * (k > 800)                     # roll and yaw it: the attitude moves
+            plant.step(ActuatorCommands(throttle, np.full(m, 0.1)), link.step_us)
+            _faults(link, k)
+            if k == nan_at:
+                plant.x[10] = np.nan                            # a corrupt rate: PX4 must not get it
+            try:
+                link.publish(plant.truth()) if publish == "truth" else link.publish_plant(plant)
+            except ValueError:
+                rx.setblocking(False)
+                with pytest.raises(BlockingIOError):
+                    rx.recv(4096)                               # nothing of the refused step was sent
+                raise
+            sent.append(rx.recv(4096))
+        assert [len(f.signatures) for f in compiled] == signatures      # compiled before the port opened
+        stats = link.stats
+        assert stats.gps_messages > 40 and stats.state_messages > STEPS // 2
+    finally:
+        link.close()
+        rx.close()
+    return sent
+
+
+@pytest.mark.parametrize("name", ["quad_x", "tricopter"])
+def test_the_compiled_path_sends_the_bytes_of_the_reference_path(name):
+    reference = _fly(name, "truth", seed=5)
+    compiled = _fly(name, "plant", seed=5)
+    assert len(compiled) == len(reference) == STEPS + 1
+    mismatched = [k for k, (a, b) in enumerate(zip(reference, compiled)) if a != b]
+    assert mismatched == []
+    parser = mavlink.MAVLink(None)
+    kinds: dict = {}
+    for datagram in compiled:
+        msgs = parser.parse_buffer(datagram)
+        assert msgs[0].get_type() == "HIL_SENSOR"
+        for msg in msgs:
+            kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
+    assert kinds["HIL_SENSOR"] == STEPS + 1 and kinds["HIL_GPS"] > 40 and kinds["HIL_STATE_QUATERNION"] > STEPS // 2
+    assert "BAD_DATA" not in kinds
+    if name == "quad_x":
+        other_seed = _fly(name, "plant", seed=6)
+        assert sum(a != b for a, b in zip(compiled, other_seed)) > STEPS // 2
+
+
+def test_a_non_finite_reading_is_refused_and_not_sent():
+    for publish in ("truth", "plant"):
+        with pytest.raises(ValueError, match=r"not finite at t = 1604000 us: \['angular_velocity_frd_rad_s'\]"):
+            _fly("quad_x", publish, seed=0, nan_at=400)
