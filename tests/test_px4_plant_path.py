@@ -1,7 +1,8 @@
 """The PX4 link's per-step path (Px4Link.publish_plant: one compiled call from the plant's arrays to
 the frames) against its reference (publish(plant.truth()): SensorSuite.sample and the encoders one by
 one), over real UDP sockets on 127.0.0.1: the same bytes for the same seed, through GPS fixes, state
-frames, block refills and sensor faults; a non-finite reading refused; nothing compiled on the way."""
+frames, block refills and sensor faults, and the same BATTERY_STATUS reports; a non-finite reading
+refused; nothing compiled on the way."""
 from __future__ import annotations
 
 import os
@@ -32,10 +33,11 @@ def _receiver() -> socket.socket:
     return s
 
 
-def _link(airframe, port: int, seed: int) -> Px4Link:
+def _link(airframe, port: int, seed: int, battery_port: int) -> Px4Link:
     # UDP mode: the link talks first, to the port we listen on (PX4's role)
     return Px4Link(airframe, udp=True, port=port, home=Home(), utc_start_us=1_765_000_000_000_000,
-                   sensor_config=SensorConfig(magnetic_year=2026.9, seed=seed), log=lambda s: None)
+                   sensor_config=SensorConfig(magnetic_year=2026.9, seed=seed), battery_port=battery_port,
+                   log=lambda s: None)
 
 
 def _faults(link: Px4Link, k: int) -> None:
@@ -56,8 +58,8 @@ def _fly(name: str, publish: str, seed: int, nan_at: int | None = None) -> list[
     airframe = load_airframe(resolve_airframe_path(name))
     plant = Plant(airframe, home_altitude_m=Home().alt_m)
     plant.warm_up()
-    rx = _receiver()
-    link = _link(airframe, rx.getsockname()[1], seed)
+    rx, battery = _receiver(), _receiver()
+    link = _link(airframe, rx.getsockname()[1], seed, battery.getsockname()[1])
     compiled = [px4_wire.frames_from_plant, sensors.sensor_step, px4_wire.encode_hil_gps]
     signatures = [len(f.signatures) for f in compiled]
     n, m = plant.n_rotors, plant.n_servos
@@ -84,9 +86,12 @@ def _fly(name: str, publish: str, seed: int, nan_at: int | None = None) -> list[
         assert [len(f.signatures) for f in compiled] == signatures      # compiled before the port opened
         stats = link.stats
         assert stats.gps_messages > 40 and stats.state_messages > STEPS // 2
+        assert link.battery.sent == STEPS * link.step_us // link.battery.INTERVAL_US + 1
+        sent += [battery.recv(4096) for _ in range(link.battery.sent)]  # BATTERY_STATUS at 10 Hz, from the plant
     finally:
         link.close()
         rx.close()
+        battery.close()
     return sent
 
 
@@ -94,18 +99,22 @@ def _fly(name: str, publish: str, seed: int, nan_at: int | None = None) -> list[
 def test_the_compiled_path_sends_the_bytes_of_the_reference_path(name):
     reference = _fly(name, "truth", seed=5)
     compiled = _fly(name, "plant", seed=5)
-    assert len(compiled) == len(reference) == STEPS + 1
+    battery_reports = STEPS * 4000 // 100_000 + 1
+    assert len(compiled) == len(reference) == STEPS + 1 + battery_reports
     mismatched = [k for k, (a, b) in enumerate(zip(reference, compiled)) if a != b]
     assert mismatched == []
     parser = mavlink.MAVLink(None)
     kinds: dict = {}
-    for datagram in compiled:
+    for datagram in compiled[:STEPS + 1]:
         msgs = parser.parse_buffer(datagram)
         assert msgs[0].get_type() == "HIL_SENSOR"
         for msg in msgs:
             kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
     assert kinds["HIL_SENSOR"] == STEPS + 1 and kinds["HIL_GPS"] > 40 and kinds["HIL_STATE_QUATERNION"] > STEPS // 2
     assert "BAD_DATA" not in kinds
+    battery = [mavlink.MAVLink(None).parse_buffer(d)[0] for d in compiled[STEPS + 1:]]
+    assert {m.get_type() for m in battery} == {"BATTERY_STATUS"}
+    assert battery[-1].current_consumed > battery[0].current_consumed   # it drew current: the readout moves
     if name == "quad_x":
         other_seed = _fly(name, "plant", seed=6)
         assert sum(a != b for a, b in zip(compiled, other_seed)) > STEPS // 2
