@@ -690,6 +690,7 @@ class SensorSuite:
         self._result = sensor_step(1, self.inputs, *self.records())
         self.service(self._result)
         self.last_finite()
+        self.projection.reproject(0.0, 0.0)          # the monitoring stream's call, from Python
         gather_sensor_inputs(np.eye(1, 13, 6)[0], np.zeros(3), 9.8, 0.0, self.inputs)
         self.reset()
 
