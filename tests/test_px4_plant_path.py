@@ -124,3 +124,24 @@ def test_a_non_finite_reading_is_refused_and_not_sent():
     for publish in ("truth", "plant"):
         with pytest.raises(ValueError, match=r"not finite at t = 1604000 us: \['angular_velocity_frd_rad_s'\]"):
             _fly("quad_x", publish, seed=0, nan_at=400)
+
+
+def test_plant_outputs_follow_the_plant_through_reset_and_wind():
+    """Plant.outputs reads what Plant.truth() is made of, and follows the arrays the plant replaces."""
+    plant = Plant(load_airframe(resolve_airframe_path("tricopter")))
+    plant.warm_up()
+    plant.step(ActuatorCommands(np.full(3, 0.6), np.array([0.05])), 4000)
+    view, truth = plant.outputs, plant.truth()
+    assert view is plant.outputs                                        # one view while nothing is replaced
+    n = plant.n_rotors
+    assert np.array_equal(view.x[0:3], truth.position_ned_m) and np.array_equal(view.x[3:6], truth.velocity_ned_m_s)
+    assert np.array_equal(view.accel_ned, truth.acceleration_ned_m_s2)
+    assert np.array_equal(view.rotor_speed, truth.rotor_speed_rad_s) and view.rotor_speed.max() > 0
+    assert view.prop[n:n + 4].tolist() == [truth.battery_voltage_v, truth.battery_current_a, truth.battery_soc,
+                                           truth.battery_consumed_mah]
+    assert view.diag[0] == truth.air_density_kg_m3 and view.gravity == 9.80665
+    plant.set_wind([3.0, -1.0, 0.0])
+    plant.reset(plant.x + 0.0)                                          # a new state array
+    after = plant.outputs
+    assert after is not view and after.x is plant.x and after.wind_ned.tolist() == [3.0, -1.0, 0.0]
+    assert after.rotor_speed.base is plant.drive_state
