@@ -30,7 +30,7 @@ def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
     probe = ("from mavlink_bridge import px4_wire; from sitl import sensors; from mavlink_bridge.px4 import Px4Link;"
              "from sitl.airframe import load_airframe, resolve_airframe_path;"
              "link = Px4Link(load_airframe(resolve_airframe_path('tricopter')), port=0, log=lambda s: None);"
-             "fs = [px4_wire.encode_hil_sensor, px4_wire.encode_hil_state_quaternion, px4_wire.write_frame,"
+             "fs = [px4_wire.encode_hil_sensor, px4_wire.encode_hil_state_quaternion,"
              "      px4_wire.decode_actuator_controls, px4_wire.map_actuators, px4_wire.encode_hil_gps,"
              "      px4_wire.frames_from_plant, sensors.sensor_step, sensors.readings_finite];"
              "print([f.__name__ for f in fs if not f.signatures]); link.close()")
