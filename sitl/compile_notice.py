@@ -23,6 +23,7 @@ _GROUPS = {
     "sitl.sensors": "sensors",
     "sitl.bench": "benchmark loop",
     "mavlink_bridge.px4_wire": "PX4 MAVLink codec",
+    "mavlink_bridge.ardupilot_wire": "ArduPilot JSON codec",
 }
 
 
