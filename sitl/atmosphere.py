@@ -58,7 +58,8 @@ def isa(altitude_m):
     return t, p, p / (GAS_CONSTANT_J_KG_K * t)
 
 
-def pressure_altitude_m(pressure_pa: float) -> float:
+@njit(cache=True, _nrt=False, error_model="numpy")
+def pressure_altitude_m(pressure_pa):
     """Inverse of the ISA pressure law (what a barometric altimeter computes)."""
     if not pressure_pa < _LAYER_BASE_PA[0]:
         return (SEA_LEVEL_TEMPERATURE_K / LAPSE_RATE_K_M) * (
