@@ -25,23 +25,21 @@ STEP_RATE_HZ = 1e6 / STEP_US
 
 
 @njit(cache=True)
-def run_steps(level, n_steps, state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out, scratch):
-    """n_steps of kernel.PLANT_STEPS[level] back to back (compiling this compiles every level)."""
-    ok = True
+def run_steps(level, n_steps, buffer, layout, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt):
+    """n_steps of kernel.PLANT_STEPS[level] back to back (compiling this compiles every level);
+    returns the worst status."""
+    status = kernel.STEP_OK
     for _ in range(n_steps):
         if level == propulsion.MECHANICAL:
-            ok = kernel.step_mechanical(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
-                                        scratch) and ok
+            s = kernel.step_mechanical(buffer, layout, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt)
         elif level == propulsion.FIRST_ORDER:
-            ok = kernel.step_first_order(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
-                                         scratch) and ok
+            s = kernel.step_first_order(buffer, layout, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt)
         elif level == propulsion.AVERAGED:
-            ok = kernel.step_averaged(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
-                                      scratch) and ok
+            s = kernel.step_averaged(buffer, layout, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt)
         else:
-            ok = kernel.step_switching(state, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt, params, chain, out,
-                                       scratch) and ok
-    return ok
+            s = kernel.step_switching(buffer, layout, rotor_cmd, servo_cmd, wind, dt, n_sub, home_alt)
+        status = max(status, s)
+    return status
 
 
 def _hover_plant(airframe, fidelity):
@@ -58,9 +56,9 @@ def bench_plant(airframe, fidelity: str, seconds: float = 1.0) -> dict:
     plant, cmd, rotor_cmd = _hover_plant(airframe, fidelity)
     servo = cmd.servo_angle_rad if plant.n_servos else np.zeros(1)
     level = propulsion.LEVELS[fidelity]
-    # the arguments as Plant.step gives them (the records as plain tuples), so the kernels are the same
-    args = ((plant.x, plant.drive_state, plant.battery_state, plant._load_coef), rotor_cmd, servo, plant.wind_ned,
-            STEP_US * 1e-6, 1, plant.home_altitude_m, *plant._kernel_records)
+    # the arguments as Plant.step gives them, so the kernels are the same
+    args = (plant._buffer, plant._layout, np.array(rotor_cmd, float), servo, plant.wind_ned, STEP_US * 1e-6, 1,
+            plant.home_altitude_m)
     run_steps(level, 10, *args)
     n, elapsed = 100, 0.0
     while elapsed < seconds:

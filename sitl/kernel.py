@@ -18,8 +18,11 @@ float64 arrays, built once by plant.py; the index constants of each array are in
   KernelParams             the airframe: body, rotors, servos, gear, propeller table   read only
   propulsion.DriveChain    drive_params, battery_params, table                          read only
   PlantState               x, drive, battery, load_coef: what a step advances           in place
-  StepOutputs              prop, accel_ned, thrusts, torques, diag: what it reports     written
+  StepOutputs              prop, accel_ned, thrusts, torques, diag, dcm: what it reports written
   Scratch                  work space, allocated once (no allocation per step)         anything
+All of them are views into one flat float64 buffer (``pack``), so that the step's entry takes one
+array and its layout (``unpack`` names the records again): numba unboxes every array argument of a
+call from Python (about 55 ns each, 26 of them), which cost more than the first_order step itself.
 There is one step kernel per fidelity level (PLANT_STEPS[level], same arguments), so that a run
 compiles only its own level's propulsion. The mechanics compile with numpy's error model (no
 division-by-zero check in the hot path): a non-finite result ends the step with False, checked on
@@ -41,6 +44,10 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numba.core import cgutils, types
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 from .atmosphere import STANDARD_GRAVITY_M_S2, isa
 from .frame import add_body_drag, build_rotor_params, rotor_thrusts, rotor_wrench
@@ -107,6 +114,7 @@ class StepOutputs(NamedTuple):
     thrusts: np.ndarray    # per rotor at the end state (N)
     torques: np.ndarray    # shaft torque per rotor at the end state (N m)
     diag: np.ndarray       # D_RHO air density, D_CONTACTS feet in contact, at the end state
+    dcm: np.ndarray        # [3, 3] body -> NED at the end state
 
 
 class Scratch(NamedTuple):
@@ -117,11 +125,116 @@ class Scratch(NamedTuple):
     rk: np.ndarray         # 5 n_state + n_rotors, for rk4_step()
     speed0: np.ndarray     # rotor speeds at the start of the step
     v0: np.ndarray         # velocity at the start of the step
+    command: np.ndarray    # the rotor commands the step runs with (throttles clipped to [0, 1])
+    saved: np.ndarray      # PlantState and StepOutputs before the step (pack: the buffer's head), for a refusal
 
     @classmethod
-    def for_sizes(cls, n_state: int, n_rotors: int) -> "Scratch":
+    def for_sizes(cls, n_state: int, n_rotors: int, n_saved: int = 1) -> "Scratch":
         return cls(np.zeros((3, 3)), np.zeros(WORK_SIZE), np.zeros(5 * n_state + n_rotors), np.zeros(n_rotors),
-                   np.zeros(3))
+                   np.zeros(3), np.zeros(n_rotors), np.zeros(n_saved))
+
+
+def empty_outputs(n_rotors: int) -> StepOutputs:
+    return StepOutputs(np.zeros(2 * n_rotors + 4), np.zeros(3), np.zeros(n_rotors), np.zeros(n_rotors),
+                       np.zeros(D_SIZE), np.zeros((3, 3)))
+
+
+# The buffer's records in order (pack, unpack): PlantState and StepOutputs first, the part of the
+# buffer a step changes, so that saving and restoring it is one copy.
+PACKED_RECORDS = (PlantState, StepOutputs, KernelParams, DriveChain, Scratch)
+_L_STATE = 0
+_L_OUT = _L_STATE + len(PlantState._fields)
+_L_PARAMS = _L_OUT + len(StepOutputs._fields)
+_L_CHAIN = _L_PARAMS + len(KernelParams._fields)
+_L_SCRATCH = _L_CHAIN + len(DriveChain._fields)
+_L_SIZE = _L_SCRATCH + len(Scratch._fields)
+# what unpack() gives each field: 1 or 2 dimensions (pack checks the arrays against it)
+PACKED_NDIM = (1, 2, 1, 1,  1, 1, 1, 1, 1, 2,  1, 2, 2, 2, 1, 1, 1, 1, 2, 2,  2, 1, 2,  2, 1, 1, 1, 1, 1, 1)
+
+
+def pack(state: PlantState, out: StepOutputs, params: KernelParams, chain: DriveChain, scratch: Scratch):
+    """One float64 buffer holding every array of the records, and its layout (per field: offset,
+    rows, columns); returns (buffer, layout, the records as views into the buffer). scratch.saved
+    must be as long as state and out together."""
+    fields = [a for record in (state, out, params, chain, scratch) for a in record]
+    assert len(fields) == _L_SIZE == len(PACKED_NDIM)
+    layout = np.zeros((_L_SIZE, 3), np.int64)
+    offset = 0
+    for k, (a, ndim) in enumerate(zip(fields, PACKED_NDIM)):
+        a = np.asarray(a, float)
+        if a.ndim != ndim:
+            raise ValueError(f"kernel.pack: field {k} has {a.ndim} dimensions, expected {ndim}")
+        layout[k] = offset, a.shape[0], a.shape[1] if ndim == 2 else 0
+        offset += a.size
+    head = sum(a.size for a in (*state, *out))
+    if scratch.saved.size != head:
+        raise ValueError(f"kernel.pack: scratch.saved holds {scratch.saved.size} values, the state and outputs {head}")
+    buffer = np.empty(offset)
+    views = []
+    for (start, rows, cols), a in zip(layout, fields):
+        v = buffer[start:start + rows * max(cols, 1)]
+        v = v.reshape(rows, cols) if cols else v
+        v[...] = a
+        views.append(v)
+    records, k = [], 0
+    for record in PACKED_RECORDS:
+        records.append(record(*views[k:k + len(record._fields)]))
+        k += len(record._fields)
+    return buffer, layout, records
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _v1(buffer, layout, k):
+    return buffer[layout[k, 0]:layout[k, 0] + layout[k, 1]]
+
+
+@intrinsic
+def _matrix_view(typingctx, flat, rows, cols):
+    """The first rows x cols values of a 1-D C array as a C-order matrix view (pack checked the
+    sizes). What reshape gives, without its run-time search for a no-copy layout (a call into
+    numba's helper library, 40 ns, for each of the ten matrices of a step)."""
+    matrix = types.Array(flat.dtype, 2, "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        view = make_array(matrix)(context, builder)
+        itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(flat.dtype)))
+        n_rows = context.cast(builder, args[1], sig.args[1], types.intp)
+        n_cols = context.cast(builder, args[2], sig.args[2], types.intp)
+        populate_array(view, data=src.data, shape=cgutils.pack_array(builder, [n_rows, n_cols]),
+                       strides=cgutils.pack_array(builder, [builder.mul(n_cols, itemsize), itemsize]),
+                       itemsize=itemsize, meminfo=src.meminfo, parent=src.parent)
+        return impl_ret_borrowed(context, builder, matrix, view._getvalue())
+
+    return matrix(flat, rows, cols), codegen
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _v2(buffer, layout, k):
+    return _matrix_view(buffer[layout[k, 0]:], layout[k, 1], layout[k, 2])
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def unpack(b, lay):
+    """The records of a pack()ed buffer: (PlantState, StepOutputs, KernelParams, DriveChain, Scratch)."""
+    s, o, p, c, w = _L_STATE, _L_OUT, _L_PARAMS, _L_CHAIN, _L_SCRATCH
+    return (PlantState(_v1(b, lay, s), _v2(b, lay, s + 1), _v1(b, lay, s + 2), _v1(b, lay, s + 3)),
+            StepOutputs(_v1(b, lay, o), _v1(b, lay, o + 1), _v1(b, lay, o + 2), _v1(b, lay, o + 3),
+                        _v1(b, lay, o + 4), _v2(b, lay, o + 5)),
+            KernelParams(_v1(b, lay, p), _v2(b, lay, p + 1), _v2(b, lay, p + 2), _v2(b, lay, p + 3),
+                         _v1(b, lay, p + 4), _v1(b, lay, p + 5), _v1(b, lay, p + 6), _v1(b, lay, p + 7),
+                         _v2(b, lay, p + 8), _v2(b, lay, p + 9)),
+            DriveChain(_v2(b, lay, c), _v1(b, lay, c + 1), _v2(b, lay, c + 2)),
+            Scratch(_v2(b, lay, w), _v1(b, lay, w + 1), _v1(b, lay, w + 2), _v1(b, lay, w + 3), _v1(b, lay, w + 4),
+                    _v1(b, lay, w + 5), _v1(b, lay, w + 6)))
+
+
+@njit(cache=True, _nrt=False, error_model="numpy")
+def restore(buffer, layout):
+    """Put back the state and outputs saved at the start of the last step (after a refusal)."""
+    saved = _v1(buffer, layout, _L_SCRATCH + 6)
+    for j in range(saved.shape[0]):
+        buffer[j] = saved[j]
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")
@@ -257,55 +370,100 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
     return True
 
 
+# status of a step (what Plant.step turns into an error)
+STEP_OK, STEP_BAD_COMMAND, STEP_DIVERGED = 0, 1, 2
+
+
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")
-def _named(state, params, chain, out, scratch):
-    return PlantState(*state), KernelParams(*params), DriveChain(*chain), StepOutputs(*out), Scratch(*scratch)
+def _begin_step(buffer, layout, rotor_cmd, servo_cmd, throttles):
+    """The records; the rotor commands into scratch.command (throttles clipped to [0, 1] as np.clip
+    does) and the state and outputs saved, or None if a command is non-finite (NaN; an infinite
+    throttle clips) before anything is touched."""
+    state, out, params, chain, scratch = unpack(buffer, layout)
+    ok = True
+    for k in range(servo_cmd.shape[0]):
+        ok = ok and np.isfinite(servo_cmd[k])
+    command = scratch.command
+    for r in range(command.shape[0]):
+        c = rotor_cmd[r]
+        if throttles:
+            ok = ok and not np.isnan(c)
+            c = 0.0 if c < 0.0 else (1.0 if c > 1.0 else c)
+        else:
+            ok = ok and np.isfinite(c)
+        command[r] = c
+    saved = scratch.saved
+    for j in range(saved.shape[0]):
+        saved[j] = buffer[j]
+    return ok, state, out, params, chain, scratch
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+def _end_step(ok, buffer, layout, out, scratch):
+    """STEP_OK with the end state's DCM in out.dcm, or the state and outputs restored."""
+    if not ok:
+        restore(buffer, layout)
+        return STEP_DIVERGED
+    for a in range(3):
+        for b in range(3):
+            out.dcm[a, b] = scratch.dcm[a, b]     # end_state_loads left the end state's there
+    return STEP_OK
 
 
 # One mechanical step (module docstring) per fidelity level, all with the same arguments:
-#   state (PlantState), rotor_cmd (throttle per rotor; mechanical: rotor speed rad/s), servo_cmd
-#   (rad, one value when there are no servos), wind_ned (m/s), dt (s), n_sub (RK4 sub-steps),
-#   home_alt (m AMSL of z = 0), params (KernelParams), chain (propulsion.DriveChain), out
-#   (StepOutputs), scratch (Scratch).
+#   buffer, layout (pack: the records), rotor_cmd (throttle per rotor; mechanical: rotor speed
+#   rad/s), servo_cmd (rad, one value when there are no servos), wind_ned (m/s), dt (s), n_sub (RK4
+#   sub-steps), home_alt (m AMSL of z = 0).
 # state.load_coef holds the rotors' load at the current state on entry and is updated for the next
-# step. Returns False if the state went non-finite; propulsion raises ValueError if it refuses.
-# The records may come as named tuples or as plain tuples of their fields in order (what Plant.step
-# passes: numba types a plain tuple of arrays in C, a named tuple in Python, about a microsecond per
-# record and call); the step names them on entry (_named, inlined).
+# step. Returns STEP_OK; STEP_BAD_COMMAND for a non-finite command (nothing touched); STEP_DIVERGED
+# if the state went non-finite (state and outputs restored). Propulsion raises ValueError if it
+# refuses a sub-step: then the caller calls restore(buffer, layout).
 @njit(cache=True, _nrt=False, error_model="numpy")
-def step_mechanical(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
-    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
-    advance_mechanical(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
+def step_mechanical(buffer, layout, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt):
+    ok, state, out, params, chain, scratch = _begin_step(buffer, layout, rotor_cmd, servo_cmd, False)
+    if not ok:
+        return STEP_BAD_COMMAND
+    advance_mechanical(state.drive, state.battery, scratch.command, state.load_coef, dt, chain.drive_params,
                        chain.battery_params, chain.table, out.prop)
     _start_speeds(state, scratch)       # ideal rotors: the commanded speed over the whole step
-    return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    ok = _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    return _end_step(ok, buffer, layout, out, scratch)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
-def step_first_order(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
-    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
+def step_first_order(buffer, layout, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt):
+    ok, state, out, params, chain, scratch = _begin_step(buffer, layout, rotor_cmd, servo_cmd, True)
+    if not ok:
+        return STEP_BAD_COMMAND
     _start_speeds(state, scratch)
-    advance_first_order(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
+    advance_first_order(state.drive, state.battery, scratch.command, state.load_coef, dt, chain.drive_params,
                         chain.battery_params, chain.table, out.prop)
-    return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    ok = _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    return _end_step(ok, buffer, layout, out, scratch)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
-def step_averaged(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
-    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
+def step_averaged(buffer, layout, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt):
+    ok, state, out, params, chain, scratch = _begin_step(buffer, layout, rotor_cmd, servo_cmd, True)
+    if not ok:
+        return STEP_BAD_COMMAND
     _start_speeds(state, scratch)
-    advance_averaged(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
+    advance_averaged(state.drive, state.battery, scratch.command, state.load_coef, dt, chain.drive_params,
                      chain.battery_params, chain.table, out.prop)
-    return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    ok = _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    return _end_step(ok, buffer, layout, out, scratch)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
-def step_switching(state, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt, params, chain, out, scratch):
-    state, params, chain, out, scratch = _named(state, params, chain, out, scratch)
+def step_switching(buffer, layout, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt):
+    ok, state, out, params, chain, scratch = _begin_step(buffer, layout, rotor_cmd, servo_cmd, True)
+    if not ok:
+        return STEP_BAD_COMMAND
     _start_speeds(state, scratch)
-    advance_switching(state.drive, state.battery, rotor_cmd, state.load_coef, dt, chain.drive_params,
+    advance_switching(state.drive, state.battery, scratch.command, state.load_coef, dt, chain.drive_params,
                       chain.battery_params, chain.table, out.prop)
-    return _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    ok = _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch)
+    return _end_step(ok, buffer, layout, out, scratch)
 
 
 PLANT_STEPS = (step_mechanical, step_first_order, step_averaged, step_switching)   # by propulsion.LEVELS

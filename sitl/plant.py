@@ -9,6 +9,7 @@ in the static equilibrium of its landing gear, so it stays put until the rotors 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -29,6 +30,13 @@ MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and se
 _GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
 
 
+def _kernel_array(values) -> np.ndarray:
+    """values as the step kernel's compiled signature takes them (a C-contiguous, writable float64
+    array): anything else would compile another specialisation in the middle of a run."""
+    a = np.asarray(values, float)
+    return a if a.flags.c_contiguous and a.flags.writeable else a.copy()
+
+
 class PlantDiverged(RuntimeError):
     """The state became non-finite: the step is refused and the state before it kept."""
 
@@ -44,7 +52,7 @@ def evaluate_derivatives(params: KernelParams, x: np.ndarray, rotor_speed: np.nd
     Returns (dx, thrust per rotor, shaft torque per rotor)."""
     n = params.rotors.shape[0]
     dx = np.zeros_like(x)
-    out = kernel.StepOutputs(np.zeros(2 * n + 4), np.zeros(3), np.zeros(n), np.zeros(n), np.zeros(kernel.D_SIZE))
+    out = kernel.empty_outputs(n)
     kernel.derivatives(x, np.asarray(rotor_speed, float),
                        np.zeros(n) if rotor_accel is None else np.asarray(rotor_accel, float),
                        np.asarray(servo_cmd, float), np.asarray(wind_ned, float), float(home_altitude_m),
@@ -94,23 +102,30 @@ class Plant:
         except ValueError as e:          # the file's name with it: `sitl run` says which file
             raise AirframeError(airframe.path, [str(e)]) from None
         self.wind_ned = np.zeros(3)
-        self._prop_out = np.zeros(2 * self.n_rotors + 4)
-        self._accel = np.zeros(3)
-        self._thrusts = np.zeros(self.n_rotors)
-        self._torques = np.zeros(self.n_rotors)
-        self._diag = np.zeros(kernel.D_SIZE)
-        self._outputs = kernel.StepOutputs(self._prop_out, self._accel, self._thrusts, self._torques, self._diag)
-        self._scratch = kernel.Scratch.for_sizes(state_size(airframe), self.n_rotors)
-        self._chain = self.propulsion.chain
-        # what the step kernel gets besides the state: the records as plain tuples (kernel.py)
-        self._kernel_records = (tuple(self.params), tuple(self._chain), tuple(self._outputs), tuple(self._scratch))
+        # every array the step kernel reads or writes, as views into one buffer (kernel.pack); the
+        # attributes below stay those views, updated in place by every step and reset
+        n_state = state_size(airframe)
+        state = kernel.PlantState(self._rest_state.copy(), propulsion.initial_drive_state(self.propulsion),
+                                  propulsion.initial_battery_state(self.propulsion), np.zeros(self.n_rotors))
+        outputs = kernel.empty_outputs(self.n_rotors)
+        n_saved = sum(a.size for a in (*state, *outputs))
+        self._buffer, self._layout, records = kernel.pack(
+            state, outputs, self.params, self.propulsion.chain,
+            kernel.Scratch.for_sizes(n_state, self.n_rotors, n_saved))
+        state, self._outputs, self.params, chain, self._scratch = records
+        self.x, self.drive_state, self.battery_state, self._load_coef = state
+        self._prop_out, self._accel, self._thrusts, self._torques, self._diag, self._dcm = self._outputs
+        # set_drive_fault writes the model's drive_params: the buffer's
+        self.propulsion = dataclasses.replace(self.propulsion, drive_params=chain.drive_params,
+                                              battery_params=chain.battery_params, table=chain.table)
+        self._chain = chain
         self._servo_rate_limit = self.params.servos[:, S_RATE].copy()
         self._mechanical = self.fidelity == "mechanical"
         self._level = propulsion.LEVELS[self.fidelity]
         self._step_kernel = kernel.PLANT_STEPS[self._level]     # compiles only this level's propulsion
         self._command_shapes = ((self.n_rotors,), (self.n_servos,))
         self._no_servo = np.zeros(1)          # the kernel's servo command when there are no servos
-        self._dcm = np.empty((3, 3))
+        self._substeps = {}                   # dt_us -> RK4 sub-steps
         self.faults = PlantFaults.none(self.n_rotors, self.n_servos)
         self._faults_active = False
         self.warmed_up = False
@@ -124,23 +139,24 @@ class Plant:
         was not warmed up."""
         commands = ActuatorCommands(np.zeros(self.n_rotors), np.zeros(self.n_servos), np.zeros(self.n_rotors))
         self.step(commands, 4000)
+        kernel.restore(self._buffer, self._layout)       # what a refused step runs (reset() follows)
         self.reset()
         self.warmed_up = True
 
     def reset(self, state: np.ndarray | None = None) -> None:
         """At rest on the ground (or at a given state), rotors stopped, battery as initially."""
-        self.x = (self._rest_state if state is None else np.asarray(state, float)).copy()
-        self.drive_state = propulsion.initial_drive_state(self.propulsion)
-        self.battery_state = propulsion.initial_battery_state(self.propulsion)
+        self.x[:] = self._rest_state if state is None else np.asarray(state, float)
+        self.drive_state[:] = propulsion.initial_drive_state(self.propulsion)
+        self.battery_state[:] = propulsion.initial_battery_state(self.propulsion)
         self.time_us = 0
         self._accel[:] = 0.0
         self._prop_out[:] = 0.0
         self._prop_out[self.n_rotors:self.n_rotors + 4] = propulsion.battery_readout(self.propulsion,
                                                                                       self.battery_state)
-        self._load_coef = np.zeros(self.n_rotors)
+        self._load_coef[:] = 0.0
         kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
                                 self.params, self._load_coef)
-        self._refresh_outputs()
+        dcm_body_to_ned(self.x[QUAT:QUAT + 4], self._dcm)
 
     def update_faults(self) -> None:
         """Apply self.faults (call after changing any of its fields); faults survive reset()."""
@@ -174,49 +190,43 @@ class Plant:
         if self._mechanical:
             if commands.rotor_speed_rad_s is None:
                 raise ValueError("fidelity 'mechanical' needs ActuatorCommands.rotor_speed_rad_s")
-            rotor_cmd = np.asarray(commands.rotor_speed_rad_s, float)
+            rotor_cmd = _kernel_array(commands.rotor_speed_rad_s)
         else:
-            rotor_cmd = np.asarray(commands.rotor_throttle, float)
-        servo_cmd = np.asarray(commands.servo_angle_rad, float)
+            rotor_cmd = _kernel_array(commands.rotor_throttle)
+        servo_cmd = _kernel_array(commands.servo_angle_rad)
         if (rotor_cmd.shape, servo_cmd.shape) != self._command_shapes:
             raise ValueError(f"expected {self.n_rotors} rotor and {self.n_servos} servo commands, "
                              f"got {rotor_cmd.shape} and {servo_cmd.shape}")
-        # The usual case checked on plain floats (np.clip and np.all(np.isfinite) cost 1-2 us each on a
-        # handful of values): every command finite (so is their sum; an overflow to inf takes the exact
-        # path) and every throttle already in [0, 1], where np.clip would return the values unchanged.
-        rotors = rotor_cmd.tolist()
-        if math.isfinite(sum(rotors) + sum(servo_cmd.tolist())) and (
-                self._mechanical or (min(rotors, default=0.0) >= 0.0 and max(rotors, default=0.0) <= 1.0)):
+        if self._faults_active:          # the kernel's command check first, then the faults on the clipped throttles
+            if np.isnan(rotor_cmd).any() or not np.isfinite(servo_cmd).all() or (
+                    self._mechanical and not np.isfinite(rotor_cmd).all()):
+                self._refuse_command(rotor_cmd, servo_cmd)
             if not self._mechanical:
-                rotor_cmd = rotor_cmd.copy()      # what np.clip hands the kernel: a fresh array
-        else:
-            if not self._mechanical:
-                rotor_cmd = np.clip(rotor_cmd, 0.0, 1.0)
-            if not (np.all(np.isfinite(rotor_cmd)) and np.all(np.isfinite(servo_cmd))):
-                raise ValueError(f"non-finite actuator command: rotors {rotor_cmd}, servos {servo_cmd}")
-        if self._faults_active:
-            if not self._mechanical:
-                rotor_cmd = self.faults.rotor_command(rotor_cmd)
+                rotor_cmd = self.faults.rotor_command(np.clip(rotor_cmd, 0.0, 1.0))
             servo_cmd = self.faults.servo_command(servo_cmd)
-        dt = dt_us * 1e-6
-        n_sub = max(1, math.ceil(dt / MAX_RIGID_SUBSTEP_S - 1e-9))
-        saved = (self.x.copy(), self.drive_state.copy(), self.battery_state.copy())
+        n_sub = self._substeps.get(dt_us)
+        if n_sub is None:
+            n_sub = self._substeps[dt_us] = max(1, math.ceil(dt_us * 1e-6 / MAX_RIGID_SUBSTEP_S - 1e-9))
+        # the kernel clips the throttles, checks the commands, saves the state and outputs, steps, and
+        # restores them if the state went non-finite (kernel.STEP_*)
         try:
-            ok = self._step_kernel((self.x, self.drive_state, self.battery_state, self._load_coef), rotor_cmd,
-                                   servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt, n_sub,
-                                   self.home_altitude_m, *self._kernel_records)
+            status = self._step_kernel(self._buffer, self._layout, rotor_cmd,
+                                       servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt_us * 1e-6,
+                                       n_sub, self.home_altitude_m)
             why = ""
         except ValueError as e:          # advance_propulsion refused a sub-step: the state is half-advanced
-            ok, why = False, f" ({e})"
-        if not ok:
-            self.x, self.drive_state, self.battery_state = saved
+            kernel.restore(self._buffer, self._layout)
+            status, why = kernel.STEP_DIVERGED, f" ({e})"
+        if status != kernel.STEP_OK:
+            if status == kernel.STEP_BAD_COMMAND:
+                self._refuse_command(rotor_cmd, servo_cmd)
             raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "
-                                f"{rotor_cmd} and servo commands {servo_cmd}; step refused{why}")
+                                f"{self._scratch.command.copy()} and servo commands {servo_cmd}; step refused{why}")
         self.time_us += int(dt_us)
-        self._refresh_outputs()
 
-    def _refresh_outputs(self) -> None:
-        dcm_body_to_ned(self.x[QUAT:QUAT + 4], self._dcm)     # read by truth() only, within the call
+    def _refuse_command(self, rotor_cmd, servo_cmd):
+        shown = rotor_cmd if self._mechanical else np.clip(rotor_cmd, 0.0, 1.0)
+        raise ValueError(f"non-finite actuator command: rotors {shown}, servos {servo_cmd}")
 
     @property
     def thrusts_n(self) -> np.ndarray:
