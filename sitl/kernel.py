@@ -183,56 +183,64 @@ def pack(state: PlantState, out: StepOutputs, params: KernelParams, chain: Drive
     return buffer, layout, records
 
 
-@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
-def _v1(buffer, layout, k):
-    return buffer[layout[k, 0]:layout[k, 0] + layout[k, 1]]
+def _view_codegen(ndim):
+    def codegen(context, builder, sig, args):
+        flat_type = sig.args[0]
+        src = make_array(flat_type)(context, builder, args[0])
+        view = make_array(sig.return_type)(context, builder)
+        itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(flat_type.dtype)))
+        start, *dims = (context.cast(builder, v, t, types.intp) for v, t in zip(args[1:], sig.args[1:]))
+        strides = [itemsize] if ndim == 1 else [builder.mul(dims[1], itemsize), itemsize]
+        populate_array(view, data=builder.gep(src.data, [start]), shape=cgutils.pack_array(builder, dims),
+                       strides=cgutils.pack_array(builder, strides), itemsize=itemsize, meminfo=src.meminfo,
+                       parent=src.parent)
+        return impl_ret_borrowed(context, builder, sig.return_type, view._getvalue())
+    return codegen
 
 
 @intrinsic
-def _matrix_view(typingctx, flat, rows, cols):
-    """The first rows x cols values of a 1-D C array as a C-order matrix view (pack checked the
-    sizes). What reshape gives, without its run-time search for a no-copy layout (a call into
-    numba's helper library, 40 ns, for each of the ten matrices of a step)."""
-    matrix = types.Array(flat.dtype, 2, "C")
-
-    def codegen(context, builder, sig, args):
-        src = make_array(sig.args[0])(context, builder, args[0])
-        view = make_array(matrix)(context, builder)
-        itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(flat.dtype)))
-        n_rows = context.cast(builder, args[1], sig.args[1], types.intp)
-        n_cols = context.cast(builder, args[2], sig.args[2], types.intp)
-        populate_array(view, data=src.data, shape=cgutils.pack_array(builder, [n_rows, n_cols]),
-                       strides=cgutils.pack_array(builder, [builder.mul(n_cols, itemsize), itemsize]),
-                       itemsize=itemsize, meminfo=src.meminfo, parent=src.parent)
-        return impl_ret_borrowed(context, builder, matrix, view._getvalue())
-
-    return matrix(flat, rows, cols), codegen
+def _vector_view(typingctx, flat, start, n):
+    """flat[start:start + n] (pack checked the bounds), typed directly: a helper function per field
+    would be inlined thirty times into a step kernel, seconds of a cold compile."""
+    return types.Array(flat.dtype, 1, "C")(flat, start, n), _view_codegen(1)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
-def _v2(buffer, layout, k):
-    return _matrix_view(buffer[layout[k, 0]:], layout[k, 1], layout[k, 2])
+@intrinsic
+def _matrix_view(typingctx, flat, start, rows, cols):
+    """flat[start:start + rows * cols] as a C-order rows x cols matrix view (what reshape gives,
+    without its run-time search for a no-copy layout, a call into numba's helper library)."""
+    return types.Array(flat.dtype, 2, "C")(flat, start, rows, cols), _view_codegen(2)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def unpack(b, lay):
     """The records of a pack()ed buffer: (PlantState, StepOutputs, KernelParams, DriveChain, Scratch)."""
+    at, n, m = lay[:, 0], lay[:, 1], lay[:, 2]
     s, o, p, c, w = _L_STATE, _L_OUT, _L_PARAMS, _L_CHAIN, _L_SCRATCH
-    return (PlantState(_v1(b, lay, s), _v2(b, lay, s + 1), _v1(b, lay, s + 2), _v1(b, lay, s + 3)),
-            StepOutputs(_v1(b, lay, o), _v1(b, lay, o + 1), _v1(b, lay, o + 2), _v1(b, lay, o + 3),
-                        _v1(b, lay, o + 4), _v2(b, lay, o + 5)),
-            KernelParams(_v1(b, lay, p), _v2(b, lay, p + 1), _v2(b, lay, p + 2), _v2(b, lay, p + 3),
-                         _v1(b, lay, p + 4), _v1(b, lay, p + 5), _v1(b, lay, p + 6), _v1(b, lay, p + 7),
-                         _v2(b, lay, p + 8), _v2(b, lay, p + 9)),
-            DriveChain(_v2(b, lay, c), _v1(b, lay, c + 1), _v2(b, lay, c + 2)),
-            Scratch(_v2(b, lay, w), _v1(b, lay, w + 1), _v1(b, lay, w + 2), _v1(b, lay, w + 3), _v1(b, lay, w + 4),
-                    _v1(b, lay, w + 5), _v1(b, lay, w + 6)))
+    return (PlantState(_vector_view(b, at[s], n[s]), _matrix_view(b, at[s + 1], n[s + 1], m[s + 1]),
+                       _vector_view(b, at[s + 2], n[s + 2]), _vector_view(b, at[s + 3], n[s + 3])),
+            StepOutputs(_vector_view(b, at[o], n[o]), _vector_view(b, at[o + 1], n[o + 1]),
+                        _vector_view(b, at[o + 2], n[o + 2]), _vector_view(b, at[o + 3], n[o + 3]),
+                        _vector_view(b, at[o + 4], n[o + 4]), _matrix_view(b, at[o + 5], n[o + 5], m[o + 5])),
+            KernelParams(_vector_view(b, at[p], n[p]), _matrix_view(b, at[p + 1], n[p + 1], m[p + 1]),
+                         _matrix_view(b, at[p + 2], n[p + 2], m[p + 2]),
+                         _matrix_view(b, at[p + 3], n[p + 3], m[p + 3]), _vector_view(b, at[p + 4], n[p + 4]),
+                         _vector_view(b, at[p + 5], n[p + 5]), _vector_view(b, at[p + 6], n[p + 6]),
+                         _vector_view(b, at[p + 7], n[p + 7]), _matrix_view(b, at[p + 8], n[p + 8], m[p + 8]),
+                         _matrix_view(b, at[p + 9], n[p + 9], m[p + 9])),
+            DriveChain(_matrix_view(b, at[c], n[c], m[c]), _vector_view(b, at[c + 1], n[c + 1]),
+                       _matrix_view(b, at[c + 2], n[c + 2], m[c + 2])),
+            Scratch(_matrix_view(b, at[w], n[w], m[w]), _vector_view(b, at[w + 1], n[w + 1]),
+                    _vector_view(b, at[w + 2], n[w + 2]), _vector_view(b, at[w + 3], n[w + 3]),
+                    _vector_view(b, at[w + 4], n[w + 4]), _vector_view(b, at[w + 5], n[w + 5]),
+                    _vector_view(b, at[w + 6], n[w + 6])))
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
 def restore(buffer, layout):
     """Put back the state and outputs saved at the start of the last step (after a refusal)."""
-    saved = _v1(buffer, layout, _L_SCRATCH + 6)
+    k = _L_SCRATCH + 6        # Scratch.saved
+    saved = buffer[layout[k, 0]:layout[k, 0] + layout[k, 1]]
     for j in range(saved.shape[0]):
         buffer[j] = saved[j]
 
@@ -348,7 +356,7 @@ def _start_speeds(state, scratch):
         scratch.speed0[i] = state.drive[i, 0]
 
 
-@njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+@njit(cache=True, _nrt=False, error_model="numpy")     # not inlined: one compile serves every level
 def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scratch):
     """Items 3 and 4 of the module docstring, once propulsion has advanced (its mean rotor
     accelerations in out.prop). Returns False if the state went non-finite."""
