@@ -32,7 +32,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from sitl import options
+from sitl import compile_ahead, options
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
 
 
@@ -231,8 +231,11 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
         airframe = load_airframe(resolve_airframe_path(args.airframe))
         speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
         home = Home.from_env()
-        plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
-        plant.warm_up()
+        with compile_ahead.start(airframe.path, args.fidelity or airframe.fidelity, args.autopilot) as ahead:
+            plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+            ahead.wait("propulsion")
+            plant.warm_up()
+            ahead.wait("link")
         kw = {"home": home, "battery_port": args.px4_battery_port,
               "sensor_config": SensorConfig(seed=args.sensor_seed),
               "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
@@ -301,8 +304,11 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     home = Home.from_env()
     if monitoring_args is not None:
         monitoring_args = _demo_monitoring_port(monitoring_args, log)
-    plant = Plant(airframe, home_altitude_m=home.alt_m)
-    plant.warm_up()
+    with compile_ahead.start(airframe.path, airframe.fidelity, "px4") as ahead:   # a cold cache: the second core
+        plant = Plant(airframe, home_altitude_m=home.alt_m)
+        ahead.wait("propulsion")
+        plant.warm_up()
+        ahead.wait("link")
     link = Px4Link(airframe, port=port, home=home, log=log)
     monitoring = None
     if monitoring_args is not None:

@@ -104,3 +104,21 @@ def test_truth_is_a_plain_frozen_record_of_its_own(tricopter):
     arrays = [v for v in vars(truth).values() if isinstance(v, np.ndarray)]
     for mine in (plant.x, plant.drive_state, plant.battery_state, plant.wind_ned, plant._accel, plant._prop_out):
         assert not any(np.shares_memory(mine, a) for a in arrays)
+
+
+def test_a_refused_step_restores_the_outputs_and_the_load_and_keeps_every_array():
+    """The kernel saves the state and the outputs and puts them back itself; Plant's arrays are views
+    of the kernel's buffer that stay the same objects (other code holds them)."""
+    plant = stepped(load_airframe(resolve_airframe_path("tricopter")), [0.6, 0.6, 0.6], [0.1])
+    names = ("x", "drive_state", "battery_state", "_load_coef", "_accel", "_prop_out", "_diag", "_dcm", "_thrusts")
+    arrays = [getattr(plant, n) for n in names]
+    assert all(np.shares_memory(a, plant._buffer) for a in arrays)
+    before = [a.copy() for a in arrays]
+    plant.x[3:5] = 1e300
+    before[0] = plant.x.copy()
+    with pytest.raises(PlantDiverged):
+        plant.step(ActuatorCommands(np.full(3, 0.5), np.zeros(1)), 4000)
+    assert all(np.array_equal(a, b) for a, b in zip(arrays, before))
+    plant.reset()
+    plant.step(ActuatorCommands(np.full(3, 0.5), np.zeros(1)), 4000)
+    assert all(getattr(plant, n) is a for n, a in zip(names, arrays))

@@ -1,0 +1,141 @@
+"""Compile on the second core what a run needs later, while this process compiles the plant.
+
+On a cold numba cache (a fresh machine, or new sources) a first run spends most of its start-up
+compiling, one function after another in one thread (numba's compiler lock). A run knows what it
+needs: its plant's step at one fidelity level, and its link's codec and sensors. ``start`` launches
+one helper process (``python -m sitl.compile_ahead``) that compiles into the same cache, in this
+order, the electrical propulsion of that level (propulsion._averaged or _switching, the bulk of
+the step; stage "propulsion") and then the link (stage "link"), while this process compiles the
+mechanics (the ground equilibrium's derivatives, then the step). ``wait(stage)`` holds this
+process back until the helper has cached that stage, which it then loads instead of compiling.
+
+The helper says what it compiles as this process does (compile_notice.py, lines marked "second
+core"), and ends with its parent: its stdin is a pipe from it, and ``close`` stops it. A warm cache
+starts no helper; a stage the helper has not done (it failed or was stopped) compiles here, as it
+would without it.
+"""
+from __future__ import annotations
+
+import os
+import select
+import subprocess
+import sys
+import threading
+import time
+
+STAGES = ("propulsion", "link")
+WAIT_LIMIT_S = 300.0            # a helper that says nothing for this long is not waited for
+
+
+def _step_is_cached(level: int) -> bool:
+    """Whether numba's cache has an index for this level's step kernel (the cache folder is keyed by
+    the compiled sources, sitl/__init__.py: an index there is this code's)."""
+    from . import kernel
+    try:
+        return os.path.exists(kernel.PLANT_STEPS[level]._cache._cache_file._index_path)
+    except AttributeError:           # another numba's internals: take it as warm, compile here
+        return True
+
+
+class CompileAhead:
+    """The helper process of one run (or none: then wait and close do nothing)."""
+
+    def __init__(self, proc: subprocess.Popen | None = None):
+        self.proc = proc
+        self.ready: set[str] = set()
+
+    def wait(self, stage: str) -> None:
+        """Return once the helper has cached stage (or has ended, or was silent for WAIT_LIMIT_S)."""
+        if self.proc is None or stage in self.ready or self.proc.stdout is None:
+            return
+        deadline = time.monotonic() + WAIT_LIMIT_S
+        while stage not in self.ready:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self.proc.stdout], [], [], left)[0]:
+                return
+            line = self.proc.stdout.readline()
+            if not line:                 # the helper ended: what it did not do compiles here
+                self.ready.update(STAGES)
+                return
+            word, _, done = line.decode(errors="replace").strip().partition(" ")
+            if word == "ready":
+                self.ready.add(done)
+
+    def close(self) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stdout):
+            if f is not None:
+                f.close()
+        self.proc = None
+
+    def __enter__(self) -> "CompileAhead":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def start(airframe_path, fidelity: str, link: str | None) -> CompileAhead:
+    """A helper compiling fidelity's propulsion and then the link ("px4", "ardupilot" or None) for
+    this airframe, if this level's step is not in numba's cache yet."""
+    from . import propulsion
+    if _step_is_cached(propulsion.LEVELS[fidelity]):
+        return CompileAhead()
+    cmd = [sys.executable, "-m", "sitl.compile_ahead", str(airframe_path), fidelity, link or "none"]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+    return CompileAhead(proc)
+
+
+def _compile_propulsion(airframe, fidelity: str) -> None:
+    """advance_<level> as the step kernel calls it (the same array types), and the trim's
+    sector_average (the fake PX4 trims its hover at these levels)."""
+    import numpy as np
+
+    from . import propulsion
+    level = propulsion.LEVELS[fidelity]
+    if level not in (propulsion.AVERAGED, propulsion.SWITCHING):
+        return                       # mechanical and first_order: little to compile, done in the step
+    model = propulsion.build_propulsion(airframe, fidelity)
+    n = model.n_rotors
+    advance = propulsion.advance_averaged if level == propulsion.AVERAGED else propulsion.advance_switching
+    advance(propulsion.initial_drive_state(model), propulsion.initial_battery_state(model), np.zeros(n),
+            np.zeros(n), 1e-4, model.drive_params, model.battery_params, model.table, np.zeros(2 * n + 4))
+    propulsion.sector_average(0.5, 16.0, 1.0, 0.1, 1e-4, 1e-3, 0.0, 200)
+
+
+def _compile_link(airframe, link: str) -> None:
+    """Build the link on an ephemeral loopback port and close it: its constructor compiles its codec
+    and sensors before it listens (Px4Link, ArduPilotJsonLink)."""
+    from .daemon import make_link
+    if link == "px4":
+        from .sensors import Home
+        make_link("px4", airframe, port=0, home=Home.from_env(), log=lambda *a: None).close()
+    elif link == "ardupilot":
+        make_link("ardupilot", airframe, port=0, log=lambda *a: None).close()
+
+
+def _exit_with_parent() -> None:
+    sys.stdin.buffer.read()          # EOF: the parent has gone
+    os._exit(0)
+
+
+def main(argv: list[str]) -> int:
+    airframe_path, fidelity, link = argv
+    threading.Thread(target=_exit_with_parent, daemon=True).start()
+    from .airframe import load_airframe
+    from .compile_notice import announce_compiles
+    announce_compiles(lambda line: print(f"  (second core) {line.strip()}", file=sys.stderr, flush=True))
+    airframe = load_airframe(airframe_path)
+    for stage, job in (("propulsion", lambda: _compile_propulsion(airframe, fidelity)),
+                       ("link", lambda: _compile_link(airframe, link))):
+        job()
+        print(f"ready {stage}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

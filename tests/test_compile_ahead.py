@@ -1,0 +1,48 @@
+"""The second-core compile of a cold first run (sitl/compile_ahead.py): the main process waits for a
+stage only as long as the helper works on it, and never for a helper that has gone."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from sitl import compile_ahead
+from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.plant import Plant
+
+
+def _helper(script: str) -> compile_ahead.CompileAhead:
+    return compile_ahead.CompileAhead(subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE,
+                                                       stdout=subprocess.PIPE))
+
+
+def test_wait_returns_when_the_helper_says_its_stage_is_ready_and_close_stops_it():
+    with _helper("import time; print('ready propulsion', flush=True); time.sleep(60)") as ahead:
+        t0 = time.monotonic()
+        ahead.wait("propulsion")
+        assert ahead.ready == {"propulsion"} and time.monotonic() - t0 < 30
+        proc = ahead.proc
+    assert proc.returncode is not None and ahead.proc is None      # terminated by close, not after 60 s
+
+
+def test_a_helper_that_ends_early_is_not_waited_for():
+    with _helper("import sys; sys.exit(3)") as ahead:
+        ahead.wait("propulsion")
+        ahead.wait("link")
+        assert ahead.ready == set(compile_ahead.STAGES)
+
+
+def test_the_helper_exits_with_its_parent():
+    """Its stdin is a pipe from the parent: at EOF (the parent gone, even by os._exit) it exits."""
+    proc = subprocess.Popen([sys.executable, "-m", "sitl.compile_ahead", "/nonexistent.toml", "switching", "none"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    proc.stdin.close()
+    assert proc.wait(timeout=60) is not None
+
+
+def test_a_warm_cache_starts_no_helper():
+    airframe = load_airframe(resolve_airframe_path("quad_x"))
+    Plant(airframe).warm_up()                      # compiled or loaded: its index is in the cache now
+    with compile_ahead.start(airframe.path, "first_order", "px4") as ahead:
+        assert ahead.proc is None
+        ahead.wait("link")
