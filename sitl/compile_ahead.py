@@ -119,8 +119,11 @@ def _compile_link(airframe, link: str) -> None:
 
 
 def _exit_with_parent() -> None:
-    sys.stdin.buffer.read()          # EOF: the parent has gone
-    os._exit(0)
+    # the raw descriptor: a daemon thread blocked in sys.stdin's buffered reader holds its lock, and
+    # the interpreter aborts at shutdown ("could not acquire lock for <stdin>")
+    while os.read(0, 4096):
+        pass
+    os._exit(0)                      # EOF: the parent has gone
 
 
 def main(argv: list[str]) -> int:
