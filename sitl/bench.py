@@ -2,8 +2,9 @@
 
 The figure is the compiled step loop (kernel.PLANT_STEPS[level] called back to back from compiled code, as
 the daemon's hot path runs it) at a 250 Hz mechanical step, holding the hover commands in the air;
-``python_steps_per_s`` adds the Python-level Plant.step around it (argument checks, the copy kept
-for a refused step). Real-time factor = steps/s / 250; ``cpu_real_time_factor`` counts the CPU time
+``python_steps_per_s`` adds the Python-level Plant.step around it (the command's shape and type,
+the call from Python; the kernel itself clips and checks the commands and saves the state for a
+refused step). Real-time factor = steps/s / 250; ``cpu_real_time_factor`` counts the CPU time
 the loop's thread got instead of the wall clock (on a busy machine the wall figure drops with the
 share of a core the benchmark gets, the CPU figure does not).
 """

@@ -25,7 +25,7 @@ array and its layout (``unpack`` names the records again): numba unboxes every a
 call from Python (about 55 ns each, 26 of them), which cost more than the first_order step itself.
 There is one step kernel per fidelity level (PLANT_STEPS[level], same arguments), so that a run
 compiles only its own level's propulsion. The mechanics compile with numpy's error model (no
-division-by-zero check in the hot path): a non-finite result ends the step with False, checked on
+division-by-zero check in the hot path): a non-finite result ends the step with STEP_DIVERGED, checked on
 the whole state at its end.
 
 The step's functions (here and in the physics modules it calls) compile with ``_nrt=False``: numba's
