@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 STAGES = ("propulsion", "link")
 WAIT_LIMIT_S = 300.0            # a helper that says nothing for this long is not waited for
@@ -85,8 +86,10 @@ def start(airframe_path, fidelity: str, link: str | None) -> CompileAhead:
     from . import propulsion
     if _step_is_cached(propulsion.LEVELS[fidelity]):
         return CompileAhead()
-    cmd = [sys.executable, "-m", "sitl.compile_ahead", str(airframe_path), fidelity, link or "none"]
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None)
+    cmd = [sys.executable, "-m", "sitl.compile_ahead", str(Path(airframe_path).resolve()), fidelity, link or "none"]
+    # run from the folder that holds this sitl package, so that "-m" imports this very code
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None,
+                            cwd=Path(__file__).resolve().parent.parent)
     return CompileAhead(proc)
 
 
