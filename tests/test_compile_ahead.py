@@ -5,10 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from sitl import compile_ahead
 from sitl.airframe import load_airframe, resolve_airframe_path
 from sitl.plant import Plant
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _helper(script: str) -> compile_ahead.CompileAhead:
@@ -33,11 +36,16 @@ def test_a_helper_that_ends_early_is_not_waited_for():
 
 
 def test_the_helper_exits_with_its_parent():
-    """Its stdin is a pipe from the parent: at EOF (the parent gone, even by os._exit) it exits."""
-    proc = subprocess.Popen([sys.executable, "-m", "sitl.compile_ahead", "/nonexistent.toml", "switching", "none"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    """Its stdin is a pipe from the parent: at EOF (the parent gone, even by os._exit) it exits,
+    here in the middle of a minute's work."""
+    script = ("import threading, time; from sitl.compile_ahead import _exit_with_parent;"
+              "threading.Thread(target=_exit_with_parent, daemon=True).start(); time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, cwd=ROOT)
+    time.sleep(1.0)
+    assert proc.poll() is None
+    t0 = time.monotonic()
     proc.stdin.close()
-    assert proc.wait(timeout=60) is not None
+    assert proc.wait(timeout=50) == 0 and time.monotonic() - t0 < 50
 
 
 def test_a_warm_cache_starts_no_helper():
