@@ -9,8 +9,8 @@ the step; stage "propulsion") and then the link (stage "link"), while this proce
 mechanics (the ground equilibrium's derivatives, then the step). ``wait(stage)`` holds this
 process back until the helper has cached that stage, which it then loads instead of compiling.
 
-The helper says what it compiles as this process does (compile_notice.py, lines marked "second
-core"), and ends with its parent: its stdin is a pipe from it, and ``close`` stops it. A warm cache
+It starts only when a core is idle. The helper says what it compiles as this process does
+(compile_notice.py, lines marked "second core"), and ends with its parent: its stdin is a pipe from it, and ``close`` stops it. A warm cache
 starts no helper; a stage the helper has not done (it failed or was stopped) compiles here, as it
 would without it.
 """
@@ -80,11 +80,30 @@ class CompileAhead:
         self.close()
 
 
+def idle_cores(interval_s: float = 0.2) -> float:
+    """How many cores were idle over interval_s (/proc/stat; the load average lags by a minute).
+    Where /proc/stat cannot be read: every core."""
+    def sample():
+        with open("/proc/stat") as f:
+            ticks = [int(v) for v in f.readline().split()[1:]]
+        return ticks[3] + ticks[4], sum(ticks)           # idle + iowait, all
+    cores = os.cpu_count() or 1
+    try:
+        idle0, all0 = sample()
+        time.sleep(interval_s)
+        idle1, all1 = sample()
+    except (OSError, ValueError, IndexError):
+        return float(cores)
+    return cores * (idle1 - idle0) / max(all1 - all0, 1)
+
+
 def start(airframe_path, fidelity: str, link: str | None) -> CompileAhead:
     """A helper compiling fidelity's propulsion and then the link ("px4", "ardupilot" or None) for
-    this airframe, if this level's step is not in numba's cache yet."""
+    this airframe, if this level's step is not in numba's cache yet and at least half a core is
+    idle (on a machine whose cores are taken the helper only adds its own imports and compiles:
+    12.7 s of CPU more for a tricopter demo, docs/performance.md)."""
     from . import propulsion
-    if _step_is_cached(propulsion.LEVELS[fidelity]):
+    if _step_is_cached(propulsion.LEVELS[fidelity]) or idle_cores() < 0.5:
         return CompileAhead()
     cmd = [sys.executable, "-m", "sitl.compile_ahead", str(Path(airframe_path).resolve()), fidelity, link or "none"]
     # run from the folder that holds this sitl package, so that "-m" imports this very code

@@ -54,3 +54,8 @@ def test_a_warm_cache_starts_no_helper():
     with compile_ahead.start(airframe.path, "first_order", "px4") as ahead:
         assert ahead.proc is None
         ahead.wait("link")
+
+
+def test_idle_cores_is_a_share_of_the_machine():
+    import os
+    assert 0.0 <= compile_ahead.idle_cores(0.05) <= (os.cpu_count() or 1)
