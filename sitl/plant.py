@@ -112,18 +112,6 @@ class PlantOutputs(NamedTuple):
     gravity: float
 
 
-def plant_outputs(plant: "Plant") -> PlantOutputs:
-    """Plant.outputs: one view, rebuilt only when the plant has replaced one of its arrays (reset,
-    a refused step, set_wind replace x, the drive state or the wind)."""
-    view = plant.__dict__.get("_outputs_view")
-    if view is None or view.x is not plant.x or view.wind_ned is not plant.wind_ned \
-            or view.rotor_speed.base is not plant.drive_state:
-        view = PlantOutputs(plant.x, plant._accel, plant.drive_state[:, 0], plant._prop_out, plant.wind_ned,
-                            plant._diag, float(plant.params.body[B_GRAVITY]))
-        plant._outputs_view = view
-    return view
-
-
 class Plant:
     """One vehicle: parameters, state, and the step that advances it."""
 
@@ -155,6 +143,10 @@ class Plant:
         state, self._outputs, self.params, chain, self._scratch = records
         self.x, self.drive_state, self.battery_state, self._load_coef = state
         self._prop_out, self._accel, self._thrusts, self._torques, self._diag, self._dcm = self._outputs
+        # the step's outputs in place, for the links (no copy, no Truth): every array in it is written in
+        # place by step, reset and set_wind, never replaced
+        self.outputs = PlantOutputs(self.x, self._accel, self.drive_state[:, 0], self._prop_out, self.wind_ned,
+                                    self._diag, float(self.params.body[B_GRAVITY]))
         # set_drive_fault writes the model's drive_params: the buffer's
         self.propulsion = dataclasses.replace(self.propulsion, drive_params=chain.drive_params,
                                               battery_params=chain.battery_params, table=chain.table)
@@ -221,7 +213,7 @@ class Plant:
         w = np.asarray(wind_ned_m_s, float)
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise ValueError(f"wind must be three finite numbers (NED, m/s), got {wind_ned_m_s!r}")
-        self.wind_ned = w
+        self.wind_ned[:] = w                  # in place: Plant.outputs and the step read this array
 
     def step(self, commands: ActuatorCommands, dt_us: int) -> None:
         """Advance by dt_us microseconds holding the commands."""
@@ -267,8 +259,6 @@ class Plant:
     def _refuse_command(self, rotor_cmd, servo_cmd):
         shown = rotor_cmd if self._mechanical else np.clip(rotor_cmd, 0.0, 1.0)
         raise ValueError(f"non-finite actuator command: rotors {shown}, servos {servo_cmd}")
-
-    outputs = property(plant_outputs, doc="The step's outputs in place (PlantOutputs; no copy, no Truth).")
 
     @property
     def thrusts_n(self) -> np.ndarray:

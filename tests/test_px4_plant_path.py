@@ -126,8 +126,9 @@ def test_a_non_finite_reading_is_refused_and_not_sent():
             _fly("quad_x", publish, seed=0, nan_at=400)
 
 
-def test_plant_outputs_follow_the_plant_through_reset_and_wind():
-    """Plant.outputs reads what Plant.truth() is made of, and follows the arrays the plant replaces."""
+def test_plant_outputs_stay_valid_through_reset_and_wind():
+    """Plant.outputs reads what Plant.truth() is made of, and stays valid through reset and set_wind
+    (they write into its arrays)."""
     plant = Plant(load_airframe(resolve_airframe_path("tricopter")))
     plant.warm_up()
     plant.step(ActuatorCommands(np.full(3, 0.6), np.array([0.05])), 4000)
@@ -141,7 +142,7 @@ def test_plant_outputs_follow_the_plant_through_reset_and_wind():
                                            truth.battery_consumed_mah]
     assert view.diag[0] == truth.air_density_kg_m3 and view.gravity == 9.80665
     plant.set_wind([3.0, -1.0, 0.0])
-    plant.reset(plant.x + 0.0)                                          # a new state array
+    plant.reset(plant.x + 1.0)                                          # written into the same arrays
     after = plant.outputs
-    assert after is not view and after.x is plant.x and after.wind_ned.tolist() == [3.0, -1.0, 0.0]
-    assert after.rotor_speed.base is plant.drive_state
+    assert after is view and after.x is plant.x and after.wind_ned.tolist() == [3.0, -1.0, 0.0]
+    assert np.array_equal(after.x[0:3], plant.truth().position_ned_m) and after.rotor_speed.max() == 0.0
