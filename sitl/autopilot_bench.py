@@ -63,18 +63,19 @@ def _measure(url: str, window_s: float, log) -> tuple[float, float]:
         ap.wait_ready(timeout_s=300)
         idle = _speed(ap, window_s)
         log(f"    idle {idle:.1f}x; arming")
-        # the auto-disarm on the ground (10 s of sim time) is a fraction of a second of wall time here
-        ap.set_param(*(("COM_DISARM_PRFLT", -1.0) if ap.is_px4 else ("DISARM_DELAY", 0.0)))
-        for attempt in range(5):   # at 20-100x the GCS stream can drop a COMMAND_ACK: ask again
+        for attempt in range(5):   # at 20-100x the GCS stream can drop a PARAM_VALUE or COMMAND_ACK: ask again
             try:
+                # the auto-disarm on the ground (10 s of sim time) is a fraction of a second of wall time here
+                ap.set_param(*(("COM_DISARM_PRFLT", -1.0) if ap.is_px4 else ("DISARM_DELAY", 0.0)))
                 if not ap.armed:
                     ap.arm(timeout_s=180)
                 ap.takeoff(HOVER_ALTITUDE_M, timeout_s=180)
                 break
             except AutopilotError as e:
                 log(f"    {e}; again")
-        else:
-            raise AutopilotError("no take-off after 5 attempts")
+        else:                      # the idle figure stands; the row shows no hover figure (nan)
+            log("    no take-off after 5 attempts: no hover figure")
+            return idle, float("nan")
         hover = _speed(ap, window_s)
         log(f"    hover {hover:.1f}x")
         return idle, hover
