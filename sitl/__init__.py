@@ -6,9 +6,13 @@ Simulation time is an integer count of microseconds. Bridges convert at the edge
 """
 import hashlib
 import os
+import re
 from pathlib import Path
 
 __version__ = "0.1.0"
+
+
+_NUMBA_IMPORT = re.compile(rb"^\s*(from numba|import numba)\b", re.MULTILINE)
 
 
 def _numba_cache_dir() -> Path:
@@ -16,13 +20,13 @@ def _numba_cache_dir() -> Path:
 
     numba's cache=True checks only the source file of the function it loads, not the functions it
     calls from other modules, so a cached kernel would keep an edited frame or propeller model; a
-    folder keyed by the hash of every module that uses numba cannot go stale (and editing a module
-    without compiled code recompiles nothing)."""
+    folder keyed by the hash of every module that imports numba cannot go stale (and editing a module
+    without compiled code, even one whose comments name numba, recompiles nothing)."""
     digest = hashlib.sha1()
     root = Path(__file__).parent.parent
     for path in sorted([*root.joinpath("sitl").glob("*.py"), *root.joinpath("mavlink_bridge").glob("*.py")]):
         source = path.read_bytes()
-        if b"numba" in source:
+        if _NUMBA_IMPORT.search(source):           # a module that only names numba compiles nothing
             digest.update(path.name.encode())
             digest.update(source)
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")

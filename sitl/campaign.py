@@ -473,8 +473,9 @@ def execute_run(spec: dict, log_root: str | None) -> dict:
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True)
     (workdir / "spec.json").write_text(json.dumps(asdict(run)))
-    started = time.monotonic()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT), os.environ.get("PYTHONPATH", "")]))
+    _compile_untimed(run, env)
+    started = time.monotonic()
     with open(workdir / "run.log", "w") as log:
         proc = subprocess.Popen([sys.executable, "-m", "sitl.campaign", "--run-one", str(workdir)], env=env,
                                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
@@ -502,6 +503,35 @@ def execute_run(spec: dict, log_root: str | None) -> dict:
         row["logs_tar_gz"] = buf.getvalue()
         shutil.rmtree(base, ignore_errors=True)
     return row
+
+
+_COMPILED: set[tuple[str, str]] = set()        # (airframe, stack) compiled by this worker process
+
+
+def _compile_untimed(run: RunSpec, env: dict) -> None:
+    """Compile (or load from numba's cache) the plant and link a run's daemon uses, once per worker
+    process and outside the run's timeout: the timeout is for the flight, and no timeout may include
+    a compile (on a cold cache of a loaded machine that took the first flight of a fresh-clone CI
+    run past its 30 s). The cache is on disk, so the run's own daemon then only loads."""
+    key = (run.airframe, AUTOPILOTS[run.autopilot["kind"]])
+    if key in _COMPILED:
+        return
+    try:
+        subprocess.run([sys.executable, "-m", "sitl.campaign", "--compile", *key], env=env, stdin=subprocess.DEVNULL,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=1800, check=False)
+    except subprocess.TimeoutExpired:
+        pass                                       # the run itself then says what went wrong
+    _COMPILED.add(key)
+
+
+def _compile_main(airframe_name: str, stack: str) -> int:
+    from .airframe import load_airframe, resolve_airframe_path
+    from .daemon import make_link
+    from .plant import Plant
+    airframe = load_airframe(resolve_airframe_path(airframe_name))
+    Plant(airframe).warm_up()
+    make_link(stack, airframe, port=0, log=lambda s: None).close()      # its codec and sensors
+    return 0
 
 
 def _kill_group(proc: subprocess.Popen) -> None:
@@ -763,6 +793,8 @@ def campaign_command(args) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--run-one":
         sys.exit(_run_one_main(Path(sys.argv[2])))
+    if len(sys.argv) == 4 and sys.argv[1] == "--compile":
+        sys.exit(_compile_main(sys.argv[2], sys.argv[3]))
     parser = argparse.ArgumentParser(prog="python -m sitl.campaign")
     add_campaign_arguments(parser)
     sys.exit(campaign_command(parser.parse_args()))
