@@ -37,12 +37,15 @@ def _partner(port: int, steps: int, cpu: int | None, rate_hz: int) -> subprocess
 
 
 def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partner_cpu: int | None = None,
-                 rate_hz: int = FRAME_RATE_HZ) -> dict:
-    """One run of ``steps`` exchanges at ``rate_hz`` (SIM_RATE_HZ) against the lean partner; microseconds."""
+                 rate_hz: int = FRAME_RATE_HZ, exchange: bool = True) -> dict:
+    """One run of ``steps`` exchanges at ``rate_hz`` (SIM_RATE_HZ) against the lean partner; microseconds.
+    ``exchange``: the link is built with the plant, as ``sitl run`` builds it (one compiled call per
+    ordinary exchange); False measures the next_step/publish path."""
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     plant = Plant(airframe)
     plant.warm_up()
-    link = ArduPilotJsonLink(airframe, port=0, idle_timeout_s=30.0, log=lambda s: None)
+    link = ArduPilotJsonLink(airframe, port=0, idle_timeout_s=30.0, log=lambda s: None,
+                             plant=plant if exchange else None)
     stats = LoopStats()
     marks: dict = {}
 
@@ -66,11 +69,12 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
             "steps_per_s": n / wall, "real_time_factor": n / wall / rate_hz, "step_us": 1_000_000 // rate_hz}
 
 
-def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3, rate_hz: int = FRAME_RATE_HZ) -> list[dict]:
+def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3, rate_hz: int = FRAME_RATE_HZ,
+                   exchange: bool = True) -> list[dict]:
     """One row per placement, the median of ``repeats`` runs of every figure."""
     rows = []
     for name, daemon_cpu, partner_cpu in placements():
-        runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu, rate_hz) for _ in range(repeats)]
+        runs = [lockstep_run(airframe_path, steps, daemon_cpu, partner_cpu, rate_hz, exchange) for _ in range(repeats)]
         row = {k: runs[0][k] for k in ("airframe", "fidelity", "steps", "step_us")}
         for k in ("daemon_us_per_step", "plant_us_per_step", "steps_per_s", "real_time_factor"):
             row[k] = round(statistics.median(r[k] for r in runs), 1)

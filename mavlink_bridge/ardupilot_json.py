@@ -31,14 +31,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sitl import kernel
 from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
 from sitl.sensors import SensorRanges
 from sitl.types import ActuatorCommands, Truth
 
 from . import ardupilot_wire
+from .link import EXCHANGED, StepRequest
 from .link import RateLimitedWarning as _RateLimitedWarning
-from .link import StepRequest
 
 _logger = logging.getLogger(__name__)
 
@@ -151,13 +152,12 @@ class OutputDecoder:
 
     def __init__(self, outputs: ArduPilotOutputs):
         self.outputs = o = outputs
-        self._motor_slot = np.array(o.motor_channels, np.int64) - 1
-        self._servo_slot = np.array(o.servo_channels, np.int64) - 1
-        self._servo_lo = np.array(o.servo_pwm_min_us, float)
-        self._servo_trim = np.array(o.servo_pwm_trim_us, float)
-        self._servo_hi = np.array(o.servo_pwm_max_us, float)
-        self._servo_gain = np.array([sign * (-1.0 if rev else 1.0) * o.yaw_servo_angle_rad
-                                     for sign, rev in zip(o.servo_sign, o.servo_reversed)], float)
+        self.decoding = ardupilot_wire.ServoDecoding(
+            np.array(o.motor_channels, np.int64) - 1, float(o.motor_pwm_min_us), float(o.motor_pwm_max_us),
+            np.array(o.servo_channels, np.int64) - 1, np.array(o.servo_pwm_min_us, float),
+            np.array(o.servo_pwm_trim_us, float), np.array(o.servo_pwm_max_us, float),
+            np.array([sign * (-1.0 if rev else 1.0) * o.yaw_servo_angle_rad
+                      for sign, rev in zip(o.servo_sign, o.servo_reversed)], float))
         self.header = np.zeros(4, np.int64)          # ardupilot_wire.H_*: magic, rate, frame_count, channels
         self.throttle = np.zeros(len(o.motor_channels))
         self.servo_angle = np.zeros(len(o.servo_channels))
@@ -169,10 +169,7 @@ class OutputDecoder:
     def decode_packet(self, buf: np.ndarray, n: int) -> int:
         """Decode the datagram buf[:n] into self.header, self.throttle and self.servo_angle; returns
         ardupilot_wire.OK or a BAD_* code (nothing written then)."""
-        return ardupilot_wire.decode_servo_packet(
-            buf, n, self.header, self._motor_slot, float(self.outputs.motor_pwm_min_us),
-            float(self.outputs.motor_pwm_max_us), self._servo_slot, self._servo_lo, self._servo_trim, self._servo_hi,
-            self._servo_gain, self.throttle, self.servo_angle)
+        return ardupilot_wire.decode_servo_packet(buf, n, self.header, *self.decoding, self.throttle, self.servo_angle)
 
     def decode(self, pwm_us: tuple[int, ...]) -> ActuatorCommands:
         """The commands of one set of 16 or 32 PWM values, in arrays of their own."""
@@ -226,15 +223,22 @@ class ArduPilotJsonLink:
 
     Per step, Python only receives into a buffer and sends: the packet is decoded and the reply
     written by compiled code (``ardupilot_wire``), compiled here before the port opens.
-    ``publish_plant`` writes the reply straight from the plant's arrays (the daemon's path, no Truth
-    object); ``publish`` from a Truth. The StepRequest, and the arrays of its commands, are reused:
-    they hold until the next call of ``next_step``.
+    ``publish_plant`` writes the reply straight from the plant's arrays (no Truth object); ``publish``
+    from a Truth. The StepRequest, and the arrays of its commands, are reused: they hold until the next
+    call of ``next_step``.
+
+    Built with ``plant`` (the daemon's plant), the link also serves ``exchange(plant)``
+    (mavlink_bridge.link): for every ordinary frame (the next frame_count at the same rate, no plant
+    faults) one compiled call (``ardupilot_wire.exchange_<level>``) decodes the packet, steps the
+    plant and writes the reply; the first frame, a resend, a restart, a rate change, a skipped or
+    refused frame and a malformed datagram take the ``next_step`` path, which keeps the same
+    bookkeeping (``ardupilot_wire.LS_*``). That exchange is compiled with the codec, before the port opens.
     """
 
     paces_itself = True
 
     def __init__(self, airframe: Airframe, host: str = "127.0.0.1", port: int = BASE_PORT, *,
-                 send_rpm: bool = True, idle_timeout_s: float | None = None, log=None):
+                 send_rpm: bool = True, idle_timeout_s: float | None = None, log=None, plant=None):
         self.airframe = airframe
         self.decoder = OutputDecoder(ardupilot_outputs(airframe))
         self.sensor_ranges = SensorRanges.from_airframe(airframe)
@@ -251,6 +255,12 @@ class ArduPilotJsonLink:
         self._rpm_slot = np.array([ch - 1 if ch <= RPM_CHANNELS else -1                 # rpm_n of each rotor
                                    for ch in self.decoder.outputs.motor_channels], np.int64)
         self._request = StepRequest(ActuatorCommands(self.decoder.throttle, self.decoder.servo_angle), 0)
+        self._lockstep = np.zeros(ardupilot_wire.LS_SIZE, np.int64)
+        self._forget_frames()
+        self.exchange_plant = plant
+        self.exchange_compiled_s = 0.0
+        if plant is not None:
+            self._prepare_exchange(plant)
         self._warm_up_codec()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -266,11 +276,33 @@ class ArduPilotJsonLink:
         self.endpoint = f"udp:{self.address[0]}:{self.address[1]}"
         self._closed = False
         self._peer: tuple | None = None          # sender of the frame being answered
-        self._last_frame: int | None = None      # frame_count of the last frame stepped
         self._reply_len = 0                      # the reply to that frame is self._out[:_reply_len]
-        self._rate_hz: int | None = None
-        self._steps_at_rate = 0                  # steps since the last rate change / reset, for exact dt
         self._reply_pending = False
+
+    def _forget_frames(self) -> None:
+        """No frame seen yet: the frame bookkeeping (frame_count of the last frame stepped, its rate,
+        the steps at that rate for an exact dt) of both paths, in ardupilot_wire.LS_* layout."""
+        w = ardupilot_wire
+        self._lockstep[:] = 0
+        self._lockstep[w.LS_LAST_FRAME] = w.NO_FRAME
+
+    def _prepare_exchange(self, plant) -> None:
+        """The records of the compiled exchange for this plant (ardupilot_wire.exchange_<level>), as
+        plain tuples of their fields: numba types a named tuple in Python, about a microsecond a call
+        each (sitl/kernel.py)."""
+        w = ardupilot_wire
+        if plant.fidelity not in w.EXCHANGES:
+            raise ValueError(f"fidelity {plant.fidelity!r} needs rotor speeds, which ArduPilot's servo packet "
+                             f"does not carry; use one of {sorted(w.EXCHANGES)}")
+        self._exchange = w.EXCHANGES[plant.fidelity]
+        d = self.decoder
+        self._decoding = tuple(d.decoding)
+        self._plant_operands = plant.kernel_operands(d.servo_angle)
+        self._reply_format = tuple(w.ReplyFormat(self._rpm_slot, RAD_S_TO_RPM, self.send_rpm,
+                                                 self.sensor_ranges.accel_m_s2, self.sensor_ranges.gyro_rad_s,
+                                                 plant.outputs.gravity, plant.n_rotors))
+        self._exchange_state = tuple(w.ExchangeState(d.header, d.throttle, d.servo_angle, self._lockstep, self._out,
+                                                     self._record))
 
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the decoder and both reply writers before the port
@@ -288,6 +320,10 @@ class ArduPilotJsonLink:
                                               rotors, drive_state[:, 0], np.zeros(3), self._rpm_slot, RAD_S_TO_RPM,
                                               True, 1.0, 1.0)
         ardupilot_wire.saturate_imu(self._record, 1.0, 1.0)
+        if self.exchange_plant is not None:   # the packet is not the next frame: decoded, nothing stepped
+            self._exchange(self._rx_array, len(packet), 0, self._decoding, self._plant_operands,
+                           self._reply_format, self._exchange_state)
+            self.decoder.reset()
 
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:
@@ -340,6 +376,46 @@ class ArduPilotJsonLink:
         return self._out[:self._reply_len].tobytes()
 
     def next_step(self) -> StepRequest | None:
+        while (got := self._receive()) is not None:
+            request = self._handle(*got)
+            if request is not None:
+                return request
+        return None
+
+    def exchange(self, plant) -> StepRequest | str | None:
+        """The next frame (mavlink_bridge.link): EXCHANGED when it was ordinary and the plant stepped
+        and answered in one compiled call, else what next_step returns for it."""
+        if plant.faults_active:             # they act on the commands in Python: Plant.step's path
+            return self.next_step()
+        w = ardupilot_wire
+        while (got := self._receive()) is not None:
+            n, addr = got
+            t0 = time.perf_counter()
+            try:
+                result = self._exchange(self._rx_array, n, plant.time_us, self._decoding, self._plant_operands,
+                                        self._reply_format, self._exchange_state)
+            except ValueError as e:         # the propulsion refused a sub-step (Plant.step's case)
+                plant.refuse_half_step(e, self.decoder.throttle, self.decoder.servo_angle)
+            self.exchange_compiled_s += time.perf_counter() - t0
+            if result == w.NOT_ORDINARY:
+                request = self._handle(n, addr)
+                if request is not None:
+                    return request
+                continue
+            stats = self.stats
+            stats.packets += 1
+            stats.steps += 1
+            stats.channels = int(self.decoder.header[w.H_CHANNELS])
+            self._peer = addr
+            status = int(self._lockstep[w.LS_PLANT_STATUS]) if result == w.PLANT_REFUSED else kernel.STEP_OK
+            plant.finish_step(status, int(self._lockstep[w.LS_DT_US]), self.decoder.throttle, self.decoder.servo_angle)
+            self._send_reply(result)
+            return EXCHANGED
+        return None
+
+    def _receive(self) -> tuple[int, tuple] | None:
+        """Block until a datagram is in self._rx: (its length, its sender); None when closed or idle
+        for idle_timeout_s."""
         last_rx = time.monotonic()
         while not self._closed:
             try:
@@ -353,15 +429,11 @@ class ArduPilotJsonLink:
                 if self._closed:            # closed from another thread (signal handler, test)
                     return None
                 raise
-            if n < 0:
-                if self.idle_timeout_s is not None and time.monotonic() - last_rx > self.idle_timeout_s:
-                    self._say(f"no servo packet for {self.idle_timeout_s:g} s: shutting down the ArduPilot link")
-                    return None
-                continue
-            last_rx = time.monotonic()
-            request = self._handle(n, addr)
-            if request is not None:
-                return request
+            if n >= 0:
+                return n, addr
+            if self.idle_timeout_s is not None and time.monotonic() - last_rx > self.idle_timeout_s:
+                self._say(f"no servo packet for {self.idle_timeout_s:g} s: shutting down the ArduPilot link")
+                return None
         return None
 
     def close(self) -> None:
@@ -385,38 +457,41 @@ class ArduPilotJsonLink:
         self.stats.packets += 1
         self.stats.channels = channels
         reset = False
-        if self._last_frame is not None:
-            refused = ("stale_frame" if self._last_frame > frame_count > RESTART_MAX_FRAME_COUNT else
-                       "frame_jump" if frame_count > self._last_frame + MAX_FRAME_JUMP else None)
+        w = ardupilot_wire
+        lockstep = self._lockstep
+        last_frame = int(lockstep[w.LS_LAST_FRAME])
+        if last_frame != w.NO_FRAME:
+            refused = ("stale_frame" if last_frame > frame_count > RESTART_MAX_FRAME_COUNT else
+                       "frame_jump" if frame_count > last_frame + MAX_FRAME_JUMP else None)
             if refused:
                 self.stats.refused[refused] = self.stats.refused.get(refused, 0) + 1
                 self._warn(refused, f"refused a servo packet from {addr[0]}:{addr[1]}: frame_count "
-                                    f"{frame_count} after {self._last_frame} ({refused})")
+                                    f"{frame_count} after {last_frame} ({refused})")
                 return None
-            if frame_count == self._last_frame:
+            if frame_count == last_frame:
                 # our reply was lost or rejected: answer again, same state (protocols 2.4)
                 self.stats.resends += 1
                 self._peer = addr
                 if self._reply_len:
                     self._send()
                 return None
-            if frame_count < self._last_frame:
+            if frame_count < last_frame:
                 reset = True
                 self.stats.resets += 1
                 # rate-limited: two ArduPilots sharing one port would otherwise log on every packet
-                self._warn("restart", f"ArduPilot restarted (frame_count {frame_count} after {self._last_frame}, "
+                self._warn("restart", f"ArduPilot restarted (frame_count {frame_count} after {last_frame}, "
                                       f"from {addr[0]}:{addr[1]}): resetting the plant to rest on the ground")
                 decoder.reset()
                 decoder.decode_packet(self._rx_array, n)
-                self._steps_at_rate = 0
-            elif frame_count > self._last_frame + 1:
-                self.stats.skipped_frames += frame_count - self._last_frame - 1
-        if rate != self._rate_hz:
-            if self._rate_hz is not None:
-                self._say(f"ArduPilot frame rate {self._rate_hz} Hz -> {rate} Hz")
-            self._rate_hz = rate
-            self._steps_at_rate = 0
-        self._last_frame = frame_count
+                lockstep[w.LS_STEPS_AT_RATE] = 0
+            elif frame_count > last_frame + 1:
+                self.stats.skipped_frames += frame_count - last_frame - 1
+        if rate != lockstep[w.LS_RATE_HZ]:
+            if lockstep[w.LS_RATE_HZ]:
+                self._say(f"ArduPilot frame rate {lockstep[w.LS_RATE_HZ]} Hz -> {rate} Hz")
+            lockstep[w.LS_RATE_HZ] = rate
+            lockstep[w.LS_STEPS_AT_RATE] = 0
+        lockstep[w.LS_LAST_FRAME] = frame_count
         self._peer = addr
         self._reply_pending = True
         self.stats.steps += 1
@@ -441,9 +516,11 @@ class ArduPilotJsonLink:
         self._warn(reason, f"dropped a bad servo packet from {addr[0]}:{addr[1]}: {detail}")
 
     def _next_dt_us(self) -> int:
-        """1/frame_rate in whole microseconds whose running sum stays exact (1200 Hz: 833, 833, 834...)."""
-        n, r = self._steps_at_rate, self._rate_hz
-        self._steps_at_rate += 1
+        """1/frame_rate in whole microseconds whose running sum stays exact (1200 Hz: 833, 833, 834...),
+        as the compiled exchange computes it."""
+        w = ardupilot_wire
+        n, r = int(self._lockstep[w.LS_STEPS_AT_RATE]), int(self._lockstep[w.LS_RATE_HZ])
+        self._lockstep[w.LS_STEPS_AT_RATE] = n + 1
         return (n + 1) * 1_000_000 // r - n * 1_000_000 // r
 
     def _send(self) -> None:
@@ -457,5 +534,6 @@ class ArduPilotJsonLink:
 
 def make_link(airframe: Airframe, *, instance: int = 0, host: str = "127.0.0.1", port: int | None = None,
               log=None, **kw) -> ArduPilotJsonLink:
-    """The link ``sitl run --autopilot ardupilot --instance N`` uses: UDP host:9002 + 10 N."""
+    """The link ``sitl run --autopilot ardupilot --instance N`` uses: UDP host:9002 + 10 N (with the
+    daemon's ``plant=``: its compiled exchange too)."""
     return ArduPilotJsonLink(airframe, host, ardupilot_port(instance) if port is None else port, log=log, **kw)

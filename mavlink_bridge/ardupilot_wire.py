@@ -15,16 +15,20 @@ Number format (what ArduPilot's ``atof``/``strtod``/``sscanf("%f")`` read exactl
   accel, quaternion) and below a double's own precision for a position of 10 km (Vector3d).
   |v| must be below 1e15 (MAX_ABS); a non-finite or larger value is refused: the writer returns
   the negative of the record index + 1 and the link raises.
+``exchange_<level>`` is one whole exchange in one call (``ArduPilotJsonLink.exchange``): the servo
+packet decoded, the plant stepped through its level's kernel on its buffer, the reply written.
 Text, keys and key order are those of ``ardupilot_json.encode_reply`` (the Python/json reference):
 ``"\\n{...}\\n"``, compact separators, ``velocity`` before ``velocity_wind``.
 """
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
+from sitl.kernel import STEP_OK, step_averaged, step_first_order, step_switching, substep_count, unpack
 from sitl.rotations import specific_force_frd, unit_quaternion
 
 # one flat record of what the reply carries (filled from a Truth or straight from the plant's arrays)
@@ -279,3 +283,101 @@ def decode_servo_packet(buf, n, header, motor_slot, motor_pwm_min, motor_pwm_max
         frac = (pwm - trim) / (hi - trim) if pwm >= trim else (pwm - trim) / (trim - lo)
         servo_angle[k] = servo_gain[k] * frac
     return OK
+
+
+# ExchangeState.lockstep layout: the frame bookkeeping of protocols 2.4 that both paths keep
+LS_LAST_FRAME, LS_RATE_HZ, LS_STEPS_AT_RATE, LS_DT_US, LS_PLANT_STATUS, LS_SIZE = 0, 1, 2, 3, 4, 5
+NO_FRAME = -1                          # LS_LAST_FRAME before the first frame (and LS_RATE_HZ 0)
+# what an exchange returns besides a reply's length (> 0) or write_reply's -(index + 1)
+NOT_ORDINARY = 0                       # not the next frame at the same rate: the link's Python path takes it
+PLANT_REFUSED = -1000                  # the kernel refused the step: its status is in LS_PLANT_STATUS
+
+
+class ServoDecoding(NamedTuple):
+    """How the servo packet's PWM become the plant's commands (OutputDecoder's; read only)."""
+
+    motor_slot: np.ndarray       # int64, SERVOn - 1 of each rotor
+    motor_pwm_min_us: float
+    motor_pwm_max_us: float
+    servo_slot: np.ndarray       # int64, SERVOn - 1 of each tilt servo
+    servo_lo_us: np.ndarray
+    servo_trim_us: np.ndarray
+    servo_hi_us: np.ndarray
+    servo_gain: np.ndarray       # rad at full deflection, signed
+
+
+class ReplyFormat(NamedTuple):
+    """What the reply needs besides the plant's state (read only)."""
+
+    rpm_slot: np.ndarray         # int64, rpm_n - 1 of each rotor, or -1
+    rpm_per_rad_s: float
+    with_rpm: bool
+    accel_full_scale: float      # m/s^2 (SensorRanges)
+    gyro_full_scale: float       # rad/s
+    gravity: float               # m/s^2, the plant's
+    n_rotors: int
+
+
+class ExchangeState(NamedTuple):
+    """What an exchange writes: the decoded packet, the frame bookkeeping and the reply."""
+
+    header: np.ndarray           # int64, H_* (decode_servo_packet)
+    throttle: np.ndarray         # the rotor commands the plant steps on
+    servo_angle: np.ndarray      # rad, the servo commands (the plant's servo command array)
+    lockstep: np.ndarray         # int64, LS_*
+    out: np.ndarray              # uint8, the reply
+    record: np.ndarray           # R_* layout
+
+
+@njit(cache=True, inline="always")
+def _exchange(step, rx, n, time_us, decoding, plant, reply, ex):
+    """The datagram rx[:n]: when it is the next frame at the same rate (the ordinary case), step the
+    plant (``plant`` = Plant.kernel_operands: buffer, layout, servo command, wind, home altitude) over
+    1/frame_rate and write the reply for time_us + dt; returns the reply's length, or write_reply's
+    refusal, or PLANT_REFUSED. Anything else returns NOT_ORDINARY with the packet decoded into ex and
+    the bookkeeping untouched."""
+    header, throttle, servo_angle, lockstep, out, rec = ex
+    motor_slot, pwm_min, pwm_max, servo_slot, servo_lo, servo_trim, servo_hi, servo_gain = decoding
+    if decode_servo_packet(rx, n, header, motor_slot, pwm_min, pwm_max, servo_slot, servo_lo, servo_trim, servo_hi,
+                           servo_gain, throttle, servo_angle) != OK:
+        return NOT_ORDINARY
+    frame, rate = header[H_COUNT], header[H_RATE]
+    last = lockstep[LS_LAST_FRAME]
+    if last == NO_FRAME or frame != last + 1 or rate != lockstep[LS_RATE_HZ]:
+        return NOT_ORDINARY
+    s = lockstep[LS_STEPS_AT_RATE]
+    dt_us = (s + 1) * 1000000 // rate - s * 1000000 // rate      # a running sum that stays exact
+    lockstep[LS_STEPS_AT_RATE] = s + 1
+    lockstep[LS_LAST_FRAME] = frame
+    lockstep[LS_DT_US] = dt_us
+    buffer, layout, servo_cmd, wind, home_alt = plant
+    dt = dt_us * 1e-6
+    status = step(buffer, layout, throttle, servo_cmd, wind, dt, substep_count(dt), home_alt)
+    lockstep[LS_PLANT_STATUS] = status
+    if status != STEP_OK:
+        return PLANT_REFUSED
+    state, outputs, _, _, _ = unpack(buffer, layout)
+    rpm_slot, rpm_per_rad_s, with_rpm, accel_fs, gyro_fs, gravity, n_rotors = reply
+    return write_reply_from_plant(out, rec, time_us + dt_us, state.x, outputs.accel_ned, gravity, outputs.prop,
+                                  n_rotors, state.drive[:, 0], wind, rpm_slot, rpm_per_rad_s, with_rpm, accel_fs,
+                                  gyro_fs)
+
+
+# one entry per fidelity level that ArduPilot's throttles can drive (propulsion.LEVELS; mechanical
+# takes rotor speeds): each compiles only its own level's kernel
+@njit(cache=True)
+def exchange_first_order(rx, n, time_us, decoding, plant, reply, ex):
+    return _exchange(step_first_order, rx, n, time_us, decoding, plant, reply, ex)
+
+
+@njit(cache=True)
+def exchange_averaged(rx, n, time_us, decoding, plant, reply, ex):
+    return _exchange(step_averaged, rx, n, time_us, decoding, plant, reply, ex)
+
+
+@njit(cache=True)
+def exchange_switching(rx, n, time_us, decoding, plant, reply, ex):
+    return _exchange(step_switching, rx, n, time_us, decoding, plant, reply, ex)
+
+
+EXCHANGES = {"first_order": exchange_first_order, "averaged": exchange_averaged, "switching": exchange_switching}

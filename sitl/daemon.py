@@ -3,7 +3,8 @@
     plant.reset(); link.publish(plant.truth())
     loop: req = link.next_step(); None -> stop; req.reset -> plant.reset()
           plant.step(req.commands, req.dt_us); link.publish(plant.truth()); pace unless link.paces_itself
-    (``run_loop``: a link with ``publish_plant`` sends from the plant's arrays, no Truth per step)
+    (``run_loop``: a link with ``publish_plant`` sends from the plant's arrays, no Truth per step; a
+    link built with the plant steps it and replies itself in one compiled call, ``link.exchange``)
 
 Pacing (PX4, autopilot-protocols.md §1.8 step 4: "the simulator does the wall-clock pacing; PX4 only
 follows sim time"): at real time, at a speed factor (``--speed X``, else ``PX4_SIM_SPEED_FACTOR``,
@@ -30,7 +31,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sitl import compile_ahead, options
 from sitl.airframe import AirframeError, load_airframe, resolve_airframe_path
@@ -86,19 +87,38 @@ class Pacer:
 
 @dataclass
 class LoopStats:
+    """What run_loop counts. ``plant_s`` is the time in the plant's step (and, for a link's compiled
+    exchange, in its one compiled call), ``monitoring_s`` in ``on_step``, both on the wall clock
+    (perf_counter: they never block); ``link_s`` is the rest of the loop's ``clock`` since it started,
+    read at the start, the end and when asked: a per-step read of time.thread_time costs 1.6 us on
+    this VM, a twentieth of the step the daemon aims at."""
+
     steps: int = 0
     resets: int = 0
     wall_s: float = 0.0
-    plant_s: float = 0.0          # time inside plant.step and plant.truth (run_loop's clock)
-    link_s: float = 0.0           # time inside link.next_step and link.publish
+    plant_s: float = 0.0
+    monitoring_s: float = 0.0
     sim_us: int = 0
+    clock: object = field(default=time.perf_counter, repr=False, compare=False)
+    clock_start: float | None = field(default=None, repr=False, compare=False)
+    clock_end: float | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def link_s(self) -> float:
+        """The loop's clock time outside the plant and the monitoring: receive, decode, sensors,
+        encode, send, and the loop itself."""
+        if self.clock_start is None:
+            return 0.0
+        end = self.clock() if self.clock_end is None else self.clock_end
+        return max(0.0, end - self.clock_start - self.plant_s - self.monitoring_s)
 
 
 def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step=None,
              stats: LoopStats | None = None, clock=time.perf_counter) -> LoopStats:
     """The daemon loop (module docstring). Returns when the link shuts down or after max_steps.
-    ``stats`` (optional) is filled as the loop runs, so that ``on_step`` can read it. ``clock`` times
-    the plant and the link (``time.thread_time`` counts only this thread's CPU: ``sitl bench``).
+    ``stats`` (optional) is filled as the loop runs, so that ``on_step`` can read it. ``clock`` is the
+    loop's own clock, read at its start and end (``time.thread_time`` counts only this thread's CPU:
+    ``sitl run``'s stop line, ``sitl bench``); LoopStats says how the time is split.
 
     The per-step path builds no Python object it does not need: a link with ``publish_plant``
     (PX4, ArduPilot) sends straight from the plant's arrays (Plant.outputs) instead of a Truth, and an ``on_step`` with a
@@ -107,41 +127,50 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     after a reset; any other ``on_step`` every step."""
     if not plant.warmed_up:
         raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
+    from mavlink_bridge.link import EXCHANGED
+
     stats = LoopStats() if stats is None else stats
+    stats.clock, stats.clock_start, stats.clock_end = clock, clock(), None
     t_start = time.perf_counter()
+    wall = time.perf_counter
     plant.reset()
     link.publish(plant.truth())
     paces_itself = bool(link.paces_itself)
     publish_plant = getattr(link, "publish_plant", None)
+    exchange = link.exchange if getattr(link, "exchange_plant", None) is plant else None
+    compiled_s = getattr(link, "exchange_compiled_s", 0.0)
     gated = on_step is not None and hasattr(on_step, "next_due_us")
     while max_steps is None or stats.steps < max_steps:
-        t0 = clock()
-        req = link.next_step()
-        t1 = clock()
+        req = link.next_step() if exchange is None else exchange(plant)
         if req is None:
             break
-        reset = req.reset
-        if reset:
-            plant.reset()
-            stats.resets += 1
-        plant.step(req.commands, req.dt_us)
-        if publish_plant is None:
-            truth = plant.truth()
-            t2 = clock()
-            link.publish(truth)
+        truth = None
+        if req is EXCHANGED:            # stepped and answered inside the link, in one compiled call
+            reset = False
+            stats.plant_s += link.exchange_compiled_s - compiled_s
+            compiled_s = link.exchange_compiled_s
         else:
-            truth = None
-            t2 = clock()
-            publish_plant(plant)
-        t3 = clock()
-        stats.link_s += (t1 - t0) + (t3 - t2)
-        stats.plant_s += t2 - t1
+            reset = req.reset
+            if reset:
+                plant.reset()
+                stats.resets += 1
+            t0 = wall()
+            plant.step(req.commands, req.dt_us)
+            stats.plant_s += wall() - t0
+            if publish_plant is None:
+                truth = plant.truth()
+                link.publish(truth)
+            else:
+                publish_plant(plant)
         stats.steps += 1
         sim_us = stats.sim_us = plant.time_us
         if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us):
+            t0 = wall()
             on_step(plant.truth() if truth is None else truth)
+            stats.monitoring_s += wall() - t0
         if not paces_itself:
             pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
+    stats.clock_end = clock()
     stats.wall_s = time.perf_counter() - t_start
     return stats
 
@@ -238,7 +267,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
             ahead.wait("link")
         kw = {"home": home, "battery_port": args.px4_battery_port,
               "sensor_config": SensorConfig(seed=args.sensor_seed),
-              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
+              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {"plant": plant}
         link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
         from sitl.monitoring import attach_monitoring
         try:

@@ -380,6 +380,14 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
 
 # status of a step (what Plant.step turns into an error)
 STEP_OK, STEP_BAD_COMMAND, STEP_DIVERGED = 0, 1, 2
+MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
+
+
+@njit(cache=True, inline="always")
+def substep_count(dt_s):
+    """The RK4 sub-steps of a step of dt_s: the fewest of at most MAX_RIGID_SUBSTEP_S each (Plant.step
+    and the links' compiled exchanges, which step the plant themselves)."""
+    return max(1, int(np.ceil(dt_s / MAX_RIGID_SUBSTEP_S - 1e-9)))
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")

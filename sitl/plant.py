@@ -27,7 +27,6 @@ from .rotations import dcm_body_to_ned, quaternion_from_euler
 from .servo import S_RATE
 from .types import ActuatorCommands, Truth
 
-MAX_RIGID_SUBSTEP_S = 0.004   # RK4 is stable here for the gear, friction and servo time scales
 _GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
 
 
@@ -238,23 +237,50 @@ class Plant:
             servo_cmd = self.faults.servo_command(servo_cmd)
         n_sub = self._substeps.get(dt_us)
         if n_sub is None:
-            n_sub = self._substeps[dt_us] = max(1, math.ceil(dt_us * 1e-6 / MAX_RIGID_SUBSTEP_S - 1e-9))
+            n_sub = self._substeps[dt_us] = kernel.substep_count.py_func(dt_us * 1e-6)
         # the kernel clips the throttles, checks the commands, saves the state and outputs, steps, and
         # restores them if the state went non-finite (kernel.STEP_*)
         try:
             status = self._step_kernel(self._buffer, self._layout, rotor_cmd,
                                        servo_cmd if self.n_servos else self._no_servo, self.wind_ned, dt_us * 1e-6,
                                        n_sub, self.home_altitude_m)
-            why = ""
         except ValueError as e:          # advance_propulsion refused a sub-step: the state is half-advanced
-            kernel.restore(self._buffer, self._layout)
-            status, why = kernel.STEP_DIVERGED, f" ({e})"
+            self.refuse_half_step(e, rotor_cmd, servo_cmd)
+        self.finish_step(status, dt_us, rotor_cmd, servo_cmd)
+
+    @property
+    def faults_active(self) -> bool:
+        """Plant faults that act on the commands in Python (Plant.step): a link's compiled exchange,
+        which steps the kernel itself, must then leave the step to Plant.step."""
+        return self._faults_active
+
+    def kernel_operands(self, servo_cmd: np.ndarray) -> tuple:
+        """(buffer, layout, servo command, wind_ned, home altitude): what this plant's level kernel
+        (kernel.PLANT_STEPS) takes besides the rotor commands, dt and the sub-steps, for a compiled
+        caller that steps the plant itself and then calls finish_step. servo_cmd is the caller's array
+        the kernel reads the servo angles from (a placeholder is used when the airframe has none); the
+        arrays are this plant's for its whole life."""
+        if servo_cmd.shape != (self.n_servos,):
+            raise ValueError(f"expected {self.n_servos} servo commands, got an array of shape {servo_cmd.shape}")
+        return (self._buffer, self._layout, servo_cmd if self.n_servos else self._no_servo, self.wind_ned,
+                self.home_altitude_m)
+
+    def finish_step(self, status: int, dt_us: int, rotor_cmd, servo_cmd, why: str = "") -> None:
+        """After the level's kernel stepped this plant's buffer (Plant.step, or a link's compiled
+        exchange): on kernel.STEP_OK the time moves on by dt_us; otherwise (the kernel restored the state)
+        the command or the divergence is refused with an error."""
         if status != kernel.STEP_OK:
             if status == kernel.STEP_BAD_COMMAND:
                 self._refuse_command(rotor_cmd, servo_cmd)
             raise PlantDiverged(f"state became non-finite at t = {self.time_us} us with rotor commands "
                                 f"{self._scratch.command.copy()} and servo commands {servo_cmd}; step refused{why}")
         self.time_us += int(dt_us)
+
+    def refuse_half_step(self, error: ValueError, rotor_cmd, servo_cmd) -> None:
+        """The propulsion refused a sub-step (a ValueError from inside the kernel): the state is half
+        advanced, so put it back as it was before the step and raise PlantDiverged."""
+        kernel.restore(self._buffer, self._layout)
+        self.finish_step(kernel.STEP_DIVERGED, 0, rotor_cmd, servo_cmd, f" ({error})")
 
     def _refuse_command(self, rotor_cmd, servo_cmd):
         shown = rotor_cmd if self._mechanical else np.clip(rotor_cmd, 0.0, 1.0)
