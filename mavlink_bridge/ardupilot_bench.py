@@ -13,13 +13,17 @@ import argparse
 import os
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import time
 
-from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, encode_servo_packet
+import numpy as np
+
+from mavlink_bridge.ardupilot_json import PACKET_SIZES, ArduPilotJsonLink, encode_servo_packet
 from mavlink_bridge.px4_bench import ROOT, _pinned, placements
 from sitl.airframe import load_airframe, resolve_airframe_path
+from sitl.atmosphere import STANDARD_GRAVITY_M_S2
 from sitl.daemon import LoopStats, Pacer, run_loop
 from sitl.plant import Plant
 
@@ -50,8 +54,11 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
     marks: dict = {}
 
     def on_step(truth):
-        if stats.steps == WARM_UP_STEPS:
-            marks.update(t=time.perf_counter(), link=stats.link_s, plant=stats.plant_s)
+        if stats.steps >= WARM_UP_STEPS and not marks:
+            marks.update(t=time.perf_counter(), steps=stats.steps, link=stats.link_s, plant=stats.plant_s)
+            on_step.next_due_us = 2 ** 62              # called once: no Truth per step (run_loop)
+
+    on_step.next_due_us = WARM_UP_STEPS * 1_000_000 // rate_hz
 
     with _pinned(daemon_cpu):
         partner = _partner(link.address[1], WARM_UP_STEPS + steps, partner_cpu, rate_hz)
@@ -62,7 +69,7 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
         finally:
             link.close()
             partner.wait(timeout=30)
-    n = stats.steps - WARM_UP_STEPS
+    n = stats.steps - marks["steps"]
     return {"airframe": airframe.name, "fidelity": plant.fidelity, "steps": n,
             "daemon_us_per_step": (stats.link_s - marks["link"]) / n * 1e6,
             "plant_us_per_step": (stats.plant_s - marks["plant"]) / n * 1e6,
@@ -96,10 +103,44 @@ def serve_partner(port: int, steps: int, rate_hz: int) -> int:
     return 0
 
 
+def serve_null_simulator(port: int, idle_timeout_s: float = 10.0) -> int:
+    """The other way round: a JSON simulator with no physics for a real ArduCopter (``sitl bench
+    --arducopter``'s floor row). Every servo packet is answered at once with the vehicle at rest
+    (level, specific force -g, at home), the timestamp advanced by 1/frame_rate per new frame, written
+    by the link's compiled writer: what ArduCopter's speed is with a partner that costs next to
+    nothing, the round trip over loopback UDP and ArduCopter's own JSON parsing alone."""
+    from mavlink_bridge import ardupilot_wire as w
+    rec = np.zeros(w.RECORD_SIZE)
+    rec[w.R_QUAT] = 1.0
+    rec[w.R_ACCEL + 2] = -STANDARD_GRAVITY_M_S2
+    out = np.zeros(w.REPLY_BUFFER, np.uint8)
+    rx = bytearray(4096)
+    last_frame, steps, time_us = None, 0, 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
+        s.settimeout(idle_timeout_s)
+        while True:
+            try:
+                n, addr = s.recvfrom_into(rx)
+            except socket.timeout:
+                return 0
+            if n not in PACKET_SIZES:
+                continue
+            _, rate, frame = struct.unpack_from("<HHI", rx)
+            if frame != last_frame:
+                steps = 0 if last_frame is not None and frame < last_frame else steps + 1
+                last_frame = frame
+                time_us = steps * 1_000_000 // max(rate, 1)
+            length = w.write_reply(out, time_us, rec, False, False)
+            s.sendto(memoryview(out)[:length], addr)
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="python -m mavlink_bridge.ardupilot_bench")
-    p.add_argument("--partner", type=int, required=True, metavar="PORT")
-    p.add_argument("--steps", type=int, required=True)
+    role = p.add_mutually_exclusive_group(required=True)
+    role.add_argument("--partner", type=int, metavar="PORT", help="play ArduCopter to a daemon on PORT")
+    role.add_argument("--null-simulator", type=int, metavar="PORT", help="play a physics-free simulator on PORT")
+    p.add_argument("--steps", type=int, default=0)
     p.add_argument("--rate", type=int, default=FRAME_RATE_HZ, help="frame_rate of the packets (SIM_RATE_HZ)")
     a = p.parse_args()
-    sys.exit(serve_partner(a.partner, a.steps, a.rate))
+    sys.exit(serve_partner(a.partner, a.steps, a.rate) if a.partner else serve_null_simulator(a.null_simulator))

@@ -31,14 +31,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl import kernel
 from sitl.airframe import Airframe
 from sitl.ardupilot_params import ArduPilotOutputs, ardupilot_outputs
 from sitl.sensors import SensorRanges
 from sitl.types import ActuatorCommands, Truth
 
 from . import ardupilot_wire
-from .link import EXCHANGED, StepRequest
+from .link import StepRequest
 from .link import RateLimitedWarning as _RateLimitedWarning
 
 _logger = logging.getLogger(__name__)
@@ -227,12 +226,13 @@ class ArduPilotJsonLink:
     from a Truth. The StepRequest, and the arrays of its commands, are reused: they hold until the next
     call of ``next_step``.
 
-    Built with ``plant`` (the daemon's plant), the link also serves ``exchange(plant)``
-    (mavlink_bridge.link): for every ordinary frame (the next frame_count at the same rate, no plant
-    faults) one compiled call (``ardupilot_wire.exchange_<level>``) decodes the packet, steps the
-    plant and writes the reply; the first frame, a resend, a restart, a rate change, a skipped or
-    refused frame and a malformed datagram take the ``next_step`` path, which keeps the same
-    bookkeeping (``ardupilot_wire.LS_*``). That exchange is compiled with the codec, before the port opens.
+    Built with ``plant`` (the daemon's plant), the link also serves ``exchange(plant, max_steps,
+    until_us)`` (mavlink_bridge.link): ``ardupilot_wire.serve_<level>`` receives, decodes, steps the
+    plant, writes and sends in compiled code for every ordinary frame (the next frame_count at the
+    same rate, no plant faults), until the sim time until_us; the first frame, a resend, a restart, a
+    rate change, a skipped or refused frame and a malformed datagram go to the ``next_step`` path,
+    which keeps the same bookkeeping (``ardupilot_wire.LS_*``). It is compiled with the codec, before
+    the port opens.
     """
 
     paces_itself = True
@@ -259,9 +259,10 @@ class ArduPilotJsonLink:
         self._forget_frames()
         self.exchange_plant = plant
         self.exchange_compiled_s = 0.0
+        self._pending: tuple[int, tuple] | None = None     # a datagram the serving run left for next_step
+        self._warm_up_codec()
         if plant is not None:
             self._prepare_exchange(plant)
-        self._warm_up_codec()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -273,6 +274,8 @@ class ArduPilotJsonLink:
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
                               struct.pack("@ll", int(POLL_S), int(POLL_S % 1 * 1e6)))
         self.address = self._sock.getsockname()
+        if plant is not None:
+            self._socket = (self._sock.fileno(), *self._socket[1:])
         self.endpoint = f"udp:{self.address[0]}:{self.address[1]}"
         self._closed = False
         self._peer: tuple | None = None          # sender of the frame being answered
@@ -287,14 +290,15 @@ class ArduPilotJsonLink:
         self._lockstep[w.LS_LAST_FRAME] = w.NO_FRAME
 
     def _prepare_exchange(self, plant) -> None:
-        """The records of the compiled exchange for this plant (ardupilot_wire.exchange_<level>), as
-        plain tuples of their fields: numba types a named tuple in Python, about a microsecond a call
-        each (sitl/kernel.py)."""
+        """The records of the compiled serving run for this plant (ardupilot_wire.serve_<level>), as
+        plain tuples of their fields (numba types a named tuple in Python, about a microsecond a call
+        each: sitl/kernel.py), and its compile before the port opens: on a throw-away non-blocking
+        socket the run returns at once (its receive finds nothing)."""
         w = ardupilot_wire
-        if plant.fidelity not in w.EXCHANGES:
+        if plant.fidelity not in w.SERVES:
             raise ValueError(f"fidelity {plant.fidelity!r} needs rotor speeds, which ArduPilot's servo packet "
-                             f"does not carry; use one of {sorted(w.EXCHANGES)}")
-        self._exchange = w.EXCHANGES[plant.fidelity]
+                             f"does not carry; use one of {sorted(w.SERVES)}")
+        self._serve = w.SERVES[plant.fidelity]
         d = self.decoder
         self._decoding = tuple(d.decoding)
         self._plant_operands = plant.kernel_operands(d.servo_angle)
@@ -303,6 +307,17 @@ class ArduPilotJsonLink:
                                                  plant.outputs.gravity, plant.n_rotors))
         self._exchange_state = tuple(w.ExchangeState(d.header, d.throttle, d.servo_angle, self._lockstep, self._out,
                                                      self._record))
+        self._peer_sockaddr = np.zeros(w.SOCKADDR_IN_SIZE, np.uint8)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as idle:
+            idle.setblocking(False)
+            self._socket = tuple(w.Socket(idle.fileno(), self._rx_array, self._peer_sockaddr, np.zeros(1, np.uint32),
+                                          np.zeros(2, np.int64)))
+            self._serve_run(1, 0)
+        self._lockstep[w.LS_COMPUTE_NS] = 0
+
+    def _serve_run(self, max_steps: int, until_us: int) -> int:
+        return self._serve(max_steps, until_us, self._decoding, self._plant_operands, self._reply_format,
+                           self._exchange_state, self._socket)
 
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the decoder and both reply writers before the port
@@ -320,10 +335,6 @@ class ArduPilotJsonLink:
                                               rotors, drive_state[:, 0], np.zeros(3), self._rpm_slot, RAD_S_TO_RPM,
                                               True, 1.0, 1.0)
         ardupilot_wire.saturate_imu(self._record, 1.0, 1.0)
-        if self.exchange_plant is not None:   # the packet is not the next frame: decoded, nothing stepped
-            self._exchange(self._rx_array, len(packet), 0, self._decoding, self._plant_operands,
-                           self._reply_format, self._exchange_state)
-            self.decoder.reset()
 
     # -- AutopilotLink -------------------------------------------------------------------------
     def publish(self, truth: Truth) -> None:
@@ -382,36 +393,79 @@ class ArduPilotJsonLink:
                 return request
         return None
 
-    def exchange(self, plant) -> StepRequest | str | None:
-        """The next frame (mavlink_bridge.link): EXCHANGED when it was ordinary and the plant stepped
-        and answered in one compiled call, else what next_step returns for it."""
+    def exchange(self, plant, max_steps: int, until_us: int) -> int | StepRequest | None:
+        """Serve ArduPilot (mavlink_bridge.link): the number of ordinary frames stepped and answered in
+        compiled code, at most max_steps and stopping once the plant's time reaches until_us; or, for
+        a frame that is not ordinary, what next_step returns for it."""
+        w = ardupilot_wire
+        if self._pending is not None:       # left by the last serving run: the Python path's
+            (n, addr), self._pending = self._pending, None
+            request = self._handle(n, addr)
+            if request is not None:
+                return request
         if plant.faults_active:             # they act on the commands in Python: Plant.step's path
             return self.next_step()
-        w = ardupilot_wire
-        while (got := self._receive()) is not None:
-            n, addr = got
-            t0 = time.perf_counter()
+        lockstep = self._lockstep
+        while not self._closed:
+            lockstep[w.LS_TIME_US] = plant.time_us
             try:
-                result = self._exchange(self._rx_array, n, plant.time_us, self._decoding, self._plant_operands,
-                                        self._reply_format, self._exchange_state)
+                why = self._serve_run(max_steps, until_us)
             except ValueError as e:         # the propulsion refused a sub-step (Plant.step's case)
+                self._account(plant)
                 plant.refuse_half_step(e, self.decoder.throttle, self.decoder.servo_angle)
-            self.exchange_compiled_s += time.perf_counter() - t0
-            if result == w.NOT_ORDINARY:
-                request = self._handle(n, addr)
+            steps = self._account(plant)
+            if why == w.SERVED:
+                return steps
+            if why == w.STEP_REFUSED:
+                plant.finish_step(int(lockstep[w.LS_PLANT_STATUS]), 0, self.decoder.throttle,
+                                  self.decoder.servo_angle)
+            if why == w.REPLY_REFUSED:
+                self._send_reply(int(lockstep[w.LS_REPLY]))
+            if why == w.SEND_FAILED:        # say why, as the Python path does
+                self._peer = self._peer_address()
+                self._send()
+                return steps
+            if why == w.NOT_ORDINARY_DATAGRAM:
+                got = int(lockstep[w.LS_LENGTH]), self._peer_address()
+                if steps:
+                    self._pending = got
+                    return steps
+                request = self._handle(*got)
                 if request is not None:
                     return request
                 continue
-            stats = self.stats
-            stats.packets += 1
-            stats.steps += 1
-            stats.channels = int(self.decoder.header[w.H_CHANNELS])
-            self._peer = addr
-            status = int(self._lockstep[w.LS_PLANT_STATUS]) if result == w.PLANT_REFUSED else kernel.STEP_OK
-            plant.finish_step(status, int(self._lockstep[w.LS_DT_US]), self.decoder.throttle, self.decoder.servo_angle)
-            self._send_reply(result)
-            return EXCHANGED
+            if steps:                       # NO_DATAGRAM after some steps
+                return steps
+            got = self._receive()           # the receive's errors, the idle time-out and close()
+            if got is None:
+                return None
+            request = self._handle(*got)
+            if request is not None:
+                return request
         return None
+
+    def _account(self, plant) -> int:
+        """After a serving run: the plant's time, the counters, the reply a resend repeats; returns
+        the steps it made."""
+        w = ardupilot_wire
+        lockstep = self._lockstep
+        steps = int(lockstep[w.LS_STEPS])
+        lockstep[w.LS_STEPS] = 0
+        if steps:
+            plant.time_us = int(lockstep[w.LS_TIME_US])
+            self.stats.packets += steps
+            self.stats.steps += steps
+            self.stats.channels = int(self.decoder.header[w.H_CHANNELS])
+            self._reply_len = max(int(lockstep[w.LS_REPLY]), 0)
+            self._reply_pending = False
+        self.exchange_compiled_s += lockstep[w.LS_COMPUTE_NS] * 1e-9
+        lockstep[w.LS_COMPUTE_NS] = 0
+        return steps
+
+    def _peer_address(self) -> tuple[str, int]:
+        """The sender of the serving run's last datagram (struct sockaddr_in) as Python's (host, port)."""
+        a = self._peer_sockaddr
+        return socket.inet_ntoa(a[4:8].tobytes()), int(a[2]) << 8 | int(a[3])
 
     def _receive(self) -> tuple[int, tuple] | None:
         """Block until a datagram is in self._rx: (its length, its sender); None when closed or idle

@@ -15,8 +15,10 @@ Number format (what ArduPilot's ``atof``/``strtod``/``sscanf("%f")`` read exactl
   accel, quaternion) and below a double's own precision for a position of 10 km (Vector3d).
   |v| must be below 1e15 (MAX_ABS); a non-finite or larger value is refused: the writer returns
   the negative of the record index + 1 and the link raises.
-``exchange_<level>`` is one whole exchange in one call (``ArduPilotJsonLink.exchange``): the servo
-packet decoded, the plant stepped through its level's kernel on its buffer, the reply written.
+``serve_<level>`` serves ArduPilot from the link's socket (``ArduPilotJsonLink.exchange``): it receives
+each servo packet, decodes it, steps the plant through its level's kernel on its buffer, writes the
+reply and sends it, until the sim time the daemon's monitoring is due next or a frame that is not
+the next one (which it leaves to the link's Python path). Python is not on the per-step path at all.
 Text, keys and key order are those of ``ardupilot_json.encode_reply`` (the Python/json reference):
 ``"\\n{...}\\n"``, compact separators, ``velocity`` before ``velocity_wind``.
 """
@@ -26,7 +28,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from sitl.kernel import STEP_OK, step_averaged, step_first_order, step_switching, substep_count, unpack
 from sitl.rotations import specific_force_frd, unit_quaternion
@@ -285,12 +287,31 @@ def decode_servo_packet(buf, n, header, motor_slot, motor_pwm_min, motor_pwm_max
     return OK
 
 
-# ExchangeState.lockstep layout: the frame bookkeeping of protocols 2.4 that both paths keep
-LS_LAST_FRAME, LS_RATE_HZ, LS_STEPS_AT_RATE, LS_DT_US, LS_PLANT_STATUS, LS_SIZE = 0, 1, 2, 3, 4, 5
+# ExchangeState.lockstep layout: the frame bookkeeping of protocols 2.4 that both paths keep, and what
+# a compiled serving run reports back
+LS_LAST_FRAME, LS_RATE_HZ, LS_STEPS_AT_RATE, LS_DT_US, LS_PLANT_STATUS = 0, 1, 2, 3, 4
+LS_TIME_US, LS_STEPS, LS_LENGTH, LS_REPLY, LS_COMPUTE_NS, LS_SIZE = 5, 6, 7, 8, 9, 10
 NO_FRAME = -1                          # LS_LAST_FRAME before the first frame (and LS_RATE_HZ 0)
-# what an exchange returns besides a reply's length (> 0) or write_reply's -(index + 1)
+# what _exchange returns besides a reply's length (> 0) or write_reply's -(index + 1)
 NOT_ORDINARY = 0                       # not the next frame at the same rate: the link's Python path takes it
 PLANT_REFUSED = -1000                  # the kernel refused the step: its status is in LS_PLANT_STATUS
+# why a serving run (serve_<level>) returned
+SERVED = 1                             # max_steps done or until_us reached, every step answered
+NOT_ORDINARY_DATAGRAM = 2              # rx[:LS_LENGTH], from peer, is for the Python path
+NO_DATAGRAM = 3                        # recvfrom failed (SO_RCVTIMEO, a signal, an ICMP error)
+SEND_FAILED = 4                        # the last step's reply out[:LS_REPLY] was not sent
+STEP_REFUSED = 5                       # the kernel refused the last step (LS_PLANT_STATUS)
+REPLY_REFUSED = 6                      # the last step's reply could not be written (LS_REPLY < 0)
+SOCKADDR_IN_SIZE = 16
+CLOCK_MONOTONIC = 1                    # <time.h>, Linux
+
+# libc, declared by name: numba caches a call to a named external symbol (it would not cache one
+# through a ctypes pointer), and the dynamic linker gives it the process's own libc
+_recvfrom = types.ExternalFunction("recvfrom", types.intp(types.intc, types.voidptr, types.uintp, types.intc,
+                                                          types.voidptr, types.voidptr))
+_sendto = types.ExternalFunction("sendto", types.intp(types.intc, types.voidptr, types.uintp, types.intc,
+                                                      types.voidptr, types.uint32))
+_clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
 
 
 class ServoDecoding(NamedTuple):
@@ -329,6 +350,16 @@ class ExchangeState(NamedTuple):
     record: np.ndarray           # R_* layout
 
 
+class Socket(NamedTuple):
+    """The link's socket as the serving run uses it."""
+
+    fd: int
+    rx: np.ndarray               # uint8, the datagram received
+    peer: np.ndarray             # uint8[SOCKADDR_IN_SIZE], its sender (struct sockaddr_in)
+    peer_len: np.ndarray         # uint32[1], socklen_t
+    clock: np.ndarray            # int64[2], struct timespec
+
+
 @njit(cache=True, inline="always")
 def _exchange(step, rx, n, time_us, decoding, plant, reply, ex):
     """The datagram rx[:n]: when it is the next frame at the same rate (the ordinary case), step the
@@ -363,21 +394,61 @@ def _exchange(step, rx, n, time_us, decoding, plant, reply, ex):
                                   gyro_fs)
 
 
+@njit(cache=True, inline="always")
+def _now_ns(timespec):
+    _clock_gettime(CLOCK_MONOTONIC, timespec.ctypes.data)
+    return timespec[0] * 1000000000 + timespec[1]
+
+
+@njit(cache=True, inline="always")
+def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
+    """Serve ArduPilot from the socket until the plant's time (LS_TIME_US) reaches until_us, or after
+    max_steps: receive a datagram, _exchange it, send the reply to its sender, again. Returns SERVED or
+    the reason it stopped early (the other exit codes); LS_STEPS counts the steps made, LS_COMPUTE_NS
+    the monotonic clock's time between receiving and sending (the plant's share)."""
+    lockstep, out = ex[3], ex[4]
+    fd, rx, peer, peer_len, clock = sock
+    lockstep[LS_STEPS] = 0
+    while True:
+        peer_len[0] = SOCKADDR_IN_SIZE
+        n = _recvfrom(fd, rx.ctypes.data, rx.size, 0, peer.ctypes.data, peer_len.ctypes.data)
+        if n < 0:
+            return NO_DATAGRAM
+        lockstep[LS_LENGTH] = n
+        t0 = _now_ns(clock)
+        result = _exchange(step, rx, n, lockstep[LS_TIME_US], decoding, plant, reply, ex)
+        lockstep[LS_COMPUTE_NS] += _now_ns(clock) - t0
+        if result == NOT_ORDINARY:
+            return NOT_ORDINARY_DATAGRAM
+        lockstep[LS_STEPS] += 1
+        if result == PLANT_REFUSED:
+            return STEP_REFUSED
+        lockstep[LS_TIME_US] += lockstep[LS_DT_US]
+        lockstep[LS_REPLY] = result
+        if result < 0:
+            return REPLY_REFUSED
+        if _sendto(fd, out.ctypes.data, result, 0, peer.ctypes.data, peer_len[0]) < 0:
+            return SEND_FAILED
+        if lockstep[LS_STEPS] >= max_steps or lockstep[LS_TIME_US] >= until_us:
+            return SERVED
+
+
 # one entry per fidelity level that ArduPilot's throttles can drive (propulsion.LEVELS; mechanical
-# takes rotor speeds): each compiles only its own level's kernel
-@njit(cache=True)
-def exchange_first_order(rx, n, time_us, decoding, plant, reply, ex):
-    return _exchange(step_first_order, rx, n, time_us, decoding, plant, reply, ex)
+# takes rotor speeds): each compiles only its own level's kernel (numba caches neither a function
+# that takes a dispatcher nor a closure). nogil: the blocking receive lets other threads run.
+@njit(cache=True, nogil=True)
+def serve_first_order(max_steps, until_us, decoding, plant, reply, ex, sock):
+    return _serve(step_first_order, max_steps, until_us, decoding, plant, reply, ex, sock)
 
 
-@njit(cache=True)
-def exchange_averaged(rx, n, time_us, decoding, plant, reply, ex):
-    return _exchange(step_averaged, rx, n, time_us, decoding, plant, reply, ex)
+@njit(cache=True, nogil=True)
+def serve_averaged(max_steps, until_us, decoding, plant, reply, ex, sock):
+    return _serve(step_averaged, max_steps, until_us, decoding, plant, reply, ex, sock)
 
 
-@njit(cache=True)
-def exchange_switching(rx, n, time_us, decoding, plant, reply, ex):
-    return _exchange(step_switching, rx, n, time_us, decoding, plant, reply, ex)
+@njit(cache=True, nogil=True)
+def serve_switching(max_steps, until_us, decoding, plant, reply, ex, sock):
+    return _serve(step_switching, max_steps, until_us, decoding, plant, reply, ex, sock)
 
 
-EXCHANGES = {"first_order": exchange_first_order, "averaged": exchange_averaged, "switching": exchange_switching}
+SERVES = {"first_order": serve_first_order, "averaged": serve_averaged, "switching": serve_switching}

@@ -25,14 +25,16 @@ autopilot-protocols.md §2.4) and False for PX4 (the simulator paces, §1.8 step
 ``refusals()`` (optional): what the link refused, by reason ({"future_time": 3, ...}); the daemon's stop
 line and the monitoring link (SYS_STATUS errors_count1, a STATUSTEXT when refusals start) report it.
 
-``exchange(plant)`` (optional; used when ``link.exchange_plant is plant``, the plant the link was
-built with and compiled its exchange for before its port opened): one whole exchange for the common case.
-It blocks for the autopilot's next message and, when that is an ordinary next step, steps the plant and
-writes the reply with one compiled call from the received bytes to the bytes to send, sends them and
-returns ``EXCHANGED``; anything else (a reset, a rate change, a resend, plant faults, a refusal) returns
-the StepRequest that ``next_step`` would, for the loop to handle as above, or None. The link adds the
-wall time (perf_counter) of its compiled calls to ``exchange_compiled_s``, which the daemon's stop line
-counts as the plant's (with the decode and the encoders they include) and the rest as the link's.
+``exchange(plant, max_steps, until_us)`` (optional; used when ``link.exchange_plant is plant``, the
+plant the link was built with and compiled its exchange for before its port opened): the common case
+without Python on the per-step path. The link receives the autopilot's messages and, for each
+ordinary next step, steps the plant and sends the reply in compiled code, until it has made max_steps
+or the plant's time reaches until_us (when the daemon's monitoring is due); it returns how many steps
+it made (an int). A message that is not an ordinary step (a reset, a rate change, a resend, plant
+faults, a refusal) gets the StepRequest that ``next_step`` would give, for the loop to handle as
+above; None = shut down. The link adds the time of its compiled steps to ``exchange_compiled_s``
+(seconds), which the daemon's stop line counts as the plant's (with the decode and the encoders they
+include) and the rest as the link's.
 
 ``wants_real_time`` (optional, default False): a link may set it while it has no lockstep partner yet,
 so the daemon paces at real time even in ``--fast`` mode (PX4 start-up, px4-sitl-notes.md §2.5).
@@ -45,9 +47,6 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from sitl.types import ActuatorCommands, Truth
-
-
-EXCHANGED = "exchanged"      # what exchange() returns when it stepped the plant and replied itself
 
 
 @dataclass

@@ -20,6 +20,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -128,6 +129,10 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
             log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate} (instance {n})")
             with _ArduCopter(binary, "quad", speedup, rate, n):
                 rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log)))
+            log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, a JSON partner without physics "
+                "(the round trip alone)")
+            rows.append(Row("ArduCopter", "no-physics partner", rate, _floor_speed(binary, speedup, rate, n, gcs,
+                                                                                     window_s, log), float("nan")))
             for airframe in airframes:
                 log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
                 params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
@@ -137,6 +142,27 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
                     daemon._process.stop()
                     rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
     return rows
+
+
+def _floor_speed(binary: Path, speedup: float, rate: int, instance: int, gcs: str, window_s: float, log) -> float:
+    """ArduCopter's idle speed against ``ardupilot_bench.serve_null_simulator``: what any simulator on
+    the other end of its JSON link can reach at most on this machine (it cannot take off: no hover)."""
+    partner = subprocess.Popen([sys.executable, "-m", "mavlink_bridge.ardupilot_bench", "--null-simulator",
+                                str(9002 + 10 * instance)], cwd=PROJECT)
+    try:
+        with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, instance):
+            ap = AutopilotClient(gcs, timeout_s=120, log=lambda s: None)
+            try:
+                ap.wait_for("a position report", lambda: "GLOBAL_POSITION_INT" in ap.last, 300)
+                ap.pump(10.0)              # past its start-up, as the other rows (wait_ready)
+                idle = _speed(ap, window_s)
+            finally:
+                ap.close()
+    finally:
+        partner.kill()
+        partner.wait()
+    log(f"    idle {idle:.1f}x")
+    return idle
 
 
 def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, airframes=AIRFRAMES,

@@ -85,6 +85,9 @@ class Pacer:
             delay = due - self.clock()
 
 
+NO_LIMIT = 2 ** 62          # of steps or sim time, for a link's exchange
+
+
 @dataclass
 class LoopStats:
     """What run_loop counts. ``plant_s`` is the time in the plant's step (and, for a link's compiled
@@ -127,8 +130,6 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     after a reset; any other ``on_step`` every step."""
     if not plant.warmed_up:
         raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
-    from mavlink_bridge.link import EXCHANGED
-
     stats = LoopStats() if stats is None else stats
     stats.clock, stats.clock_start, stats.clock_end = clock, clock(), None
     t_start = time.perf_counter()
@@ -140,15 +141,21 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     exchange = link.exchange if getattr(link, "exchange_plant", None) is plant else None
     compiled_s = getattr(link, "exchange_compiled_s", 0.0)
     gated = on_step is not None and hasattr(on_step, "next_due_us")
+    sim_us = 0
     while max_steps is None or stats.steps < max_steps:
-        req = link.next_step() if exchange is None else exchange(plant)
+        if exchange is None:
+            req = link.next_step()
+        else:                           # as many steps as can go before on_step or max_steps
+            req = exchange(plant, 1 if not paces_itself else max_steps - stats.steps if max_steps else NO_LIMIT,
+                           on_step.next_due_us if gated else sim_us + 1 if on_step is not None else NO_LIMIT)
         if req is None:
             break
         truth = None
-        if req is EXCHANGED:            # stepped and answered inside the link, in one compiled call
+        if type(req) is int:            # steps made and answered inside the link, in compiled code
             reset = False
             stats.plant_s += link.exchange_compiled_s - compiled_s
             compiled_s = link.exchange_compiled_s
+            stats.steps += req - 1
         else:
             reset = req.reset
             if reset:

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 
 from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, encode_servo_packet
-from mavlink_bridge.link import EXCHANGED
 from sitl.airframe import load_airframe, resolve_airframe_path
-from sitl.daemon import LoopStats, Pacer, run_loop
+from sitl.daemon import NO_LIMIT, LoopStats, Pacer, run_loop
 from sitl.plant import Plant, PlantDiverged
 
 NO_REPLY = b""
@@ -130,7 +129,7 @@ def test_a_diverging_plant_is_refused_on_the_compiled_path_as_on_plant_step():
             saved = plant.x.copy()
             with pytest.raises(PlantDiverged) as e:
                 if exchange:
-                    link.exchange(plant)
+                    link.exchange(plant, 1, NO_LIMIT)
                 else:
                     request = link.next_step()
                     plant.step(request.commands, request.dt_us)
@@ -140,22 +139,34 @@ def test_a_diverging_plant_is_refused_on_the_compiled_path_as_on_plant_step():
     assert errors[0] == errors[1] and "step refused" in errors[0]
 
 
-def test_a_link_built_with_the_plant_returns_exchanged_for_an_ordinary_frame():
+def test_a_serving_run_stops_after_max_steps_and_at_until_us():
     airframe = load_airframe(resolve_airframe_path("tricopter"))
     plant = Plant(airframe)
     plant.warm_up()
     link = ArduPilotJsonLink(airframe, port=0, log=lambda s: None, plant=plant)
-    try:
+    replies: list[bytes] = []
+
+    def ardupilot():
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.settimeout(10.0)
-            s.sendto(encode_servo_packet(1200, 0, [1500] * 16), link.address)
-            first = link.exchange(plant)
-            assert first is not EXCHANGED and first.dt_us == 833     # the first frame: the loop steps it
-            plant.step(first.commands, first.dt_us)
-            link.publish_plant(plant)
-            s.recv(65000)
-            s.sendto(encode_servo_packet(1200, 1, [1500] * 16), link.address)
-            assert link.exchange(plant) is EXCHANGED
-            assert plant.time_us == 833 + 833 and b'"timestamp":0.001666' in s.recv(65000)
+            for frame in range(40):
+                s.sendto(encode_servo_packet(1200, frame, [1500] * 16), link.address)
+                replies.append(s.recv(65000))
+
+    partner = threading.Thread(target=ardupilot, daemon=True)
+    partner.start()
+    try:
+        first = link.exchange(plant, 10, NO_LIMIT)
+        assert not isinstance(first, int) and first.dt_us == 833     # the first frame: the loop steps it
+        plant.step(first.commands, first.dt_us)
+        link.publish_plant(plant)
+        assert link.exchange(plant, 10, NO_LIMIT) == 10 and plant.time_us == 11 * 833 + 3   # 833, 833, 834, ...
+        due = plant.time_us + 4 * 834 + 1                  # past four steps of 833-834 us
+        assert link.exchange(plant, NO_LIMIT, due) == 5 and plant.time_us >= due           # the step that reaches it
+        assert link.stats.steps == 16 and link.exchange_compiled_s > 0.0
+        assert b'"timestamp":%.6f' % (plant.time_us * 1e-6) in link.last_reply
+        link.exchange(plant, 24, NO_LIMIT)
+        partner.join(10)
+        assert len(replies) == 40 and replies[-1] == link.last_reply
     finally:
         link.close()
