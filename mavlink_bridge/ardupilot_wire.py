@@ -303,7 +303,8 @@ SEND_FAILED = 4                        # the last step's reply out[:LS_REPLY] wa
 STEP_REFUSED = 5                       # the kernel refused the last step (LS_PLANT_STATUS)
 REPLY_REFUSED = 6                      # the last step's reply could not be written (LS_REPLY < 0)
 SOCKADDR_IN_SIZE = 16
-CLOCK_MONOTONIC = 1                    # <time.h>, Linux
+CLOCK_THREAD_CPUTIME_ID = 3            # <time.h>, Linux
+CPU_SAMPLE_EVERY = 8                   # steps: reading a CPU clock is a system call (1.5 us on a VM)
 
 # libc, declared by name: numba caches a call to a named external symbol (it would not cache one
 # through a ctypes pointer), and the dynamic linker gives it the process's own libc
@@ -395,8 +396,8 @@ def _exchange(step, rx, n, time_us, decoding, plant, reply, ex):
 
 
 @njit(cache=True, inline="always")
-def _now_ns(timespec):
-    _clock_gettime(CLOCK_MONOTONIC, timespec.ctypes.data)
+def _cpu_ns(timespec):
+    _clock_gettime(CLOCK_THREAD_CPUTIME_ID, timespec.ctypes.data)
     return timespec[0] * 1000000000 + timespec[1]
 
 
@@ -405,7 +406,8 @@ def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
     """Serve ArduPilot from the socket until the plant's time (LS_TIME_US) reaches until_us, or after
     max_steps: receive a datagram, _exchange it, send the reply to its sender, again. Returns SERVED or
     the reason it stopped early (the other exit codes); LS_STEPS counts the steps made, LS_COMPUTE_NS
-    the monotonic clock's time between receiving and sending (the plant's share)."""
+    the thread's CPU time between receiving and sending (the plant's share, with the decode and the
+    reply), measured on every CPU_SAMPLE_EVERY-th step and scaled."""
     lockstep, out = ex[3], ex[4]
     fd, rx, peer, peer_len, clock = sock
     lockstep[LS_STEPS] = 0
@@ -415,9 +417,11 @@ def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
         if n < 0:
             return NO_DATAGRAM
         lockstep[LS_LENGTH] = n
-        t0 = _now_ns(clock)
+        sampled = lockstep[LS_STEPS_AT_RATE] % CPU_SAMPLE_EVERY == 0
+        t0 = _cpu_ns(clock) if sampled else 0
         result = _exchange(step, rx, n, lockstep[LS_TIME_US], decoding, plant, reply, ex)
-        lockstep[LS_COMPUTE_NS] += _now_ns(clock) - t0
+        if sampled:
+            lockstep[LS_COMPUTE_NS] += (_cpu_ns(clock) - t0) * CPU_SAMPLE_EVERY
         if result == NOT_ORDINARY:
             return NOT_ORDINARY_DATAGRAM
         lockstep[LS_STEPS] += 1
