@@ -32,7 +32,7 @@ ordinary next step, steps the plant and sends the reply in compiled code, until 
 or the plant's time reaches until_us (when the daemon's monitoring is due); it returns how many steps
 it made (an int). A message that is not an ordinary step (a reset, a rate change, a resend, plant
 faults, a refusal) gets the StepRequest that ``next_step`` would give, for the loop to handle as
-above; None = shut down. The link adds the time of its compiled steps to ``exchange_compiled_s``
+above; None = shut down. The link adds the thread's CPU time of its compiled steps to ``exchange_compiled_s``
 (seconds), which the daemon's stop line counts as the plant's (with the decode and the encoders they
 include) and the rest as the link's.
 

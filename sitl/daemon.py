@@ -90,11 +90,12 @@ NO_LIMIT = 2 ** 62          # of steps or sim time, for a link's exchange
 
 @dataclass
 class LoopStats:
-    """What run_loop counts. ``plant_s`` is the time in the plant's step (and, for a link's compiled
-    exchange, in its one compiled call), ``monitoring_s`` in ``on_step``, both on the wall clock
-    (perf_counter: they never block); ``link_s`` is the rest of the loop's ``clock`` since it started,
-    read at the start, the end and when asked: a per-step read of time.thread_time costs 1.6 us on
-    this VM, a twentieth of the step the daemon aims at."""
+    """What run_loop counts. ``plant_s`` is the time in the plant's step (wall clock: perf_counter, it
+    never blocks; for steps a link made in compiled code, the link's ``exchange_compiled_s``: the
+    thread's CPU in its plant step, decode and reply), ``monitoring_s`` in ``on_step`` (wall clock);
+    ``link_s`` is the rest of the loop's ``clock`` since it started, read at the start, the end and
+    when asked: a per-step read of time.thread_time costs 1.6 us on this VM, a twentieth of the step
+    the daemon aims at."""
 
     steps: int = 0
     resets: int = 0
