@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from mavlink_bridge import ardupilot_wire as wire  # noqa: E402
 from mavlink_bridge import px4_wire  # noqa: E402
 from mavlink_bridge.ardupilot_json import (MAX_FRAME_JUMP, RESTART_MAX_FRAME_COUNT, ArduPilotJsonLink,  # noqa: E402
                                            MalformedPacket, ServoPacket, decode_servo_packet,
@@ -151,11 +152,12 @@ datagrams = st.one_of(
 @given(st.lists(datagrams, max_size=40))
 def test_ardupilot_link_counts_add_up_and_resets_only_on_a_restart(ap_link, stream):
     link = ap_link
-    link._last_frame, link._rate_hz, link._steps_at_rate = 1000, 1200, 0
+    frames = link._lockstep                     # ardupilot_wire.LS_*, the link's frame bookkeeping
+    frames[[wire.LS_LAST_FRAME, wire.LS_RATE_HZ, wire.LS_STEPS_AT_RATE]] = 1000, 1200, 0
     link.stats.malformed.clear(), link.stats.refused.clear()
     p0, s0, r0 = link.stats.packets, link.stats.steps, link.stats.resends
     for item in stream:
-        last = link._last_frame
+        last = int(frames[wire.LS_LAST_FRAME])
         if isinstance(item, bytes):
             data = item
         else:
@@ -168,11 +170,11 @@ def test_ardupilot_link_counts_add_up_and_resets_only_on_a_restart(ap_link, stre
         if req is not None:
             assert req.dt_us > 0 and np.all(np.isfinite(req.commands.rotor_throttle))
             if req.reset:
-                assert link._last_frame <= RESTART_MAX_FRAME_COUNT < last
+                assert frames[wire.LS_LAST_FRAME] <= RESTART_MAX_FRAME_COUNT < last
             else:
-                assert last < link._last_frame <= last + MAX_FRAME_JUMP
+                assert last < frames[wire.LS_LAST_FRAME] <= last + MAX_FRAME_JUMP
         else:
-            assert link._last_frame == last
+            assert frames[wire.LS_LAST_FRAME] == last
         link._reply_pending = False
     st_ = link.stats
     assert st_.packets - p0 + st_.malformed_total == len(stream)
