@@ -54,8 +54,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mavlink_bridge import px4_wire  # noqa: E402
-from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
+from mavlink_bridge import px4_exchange, px4_wire  # noqa: E402
+from mavlink_bridge.link import EXCHANGED, RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.kernel import D_RHO  # noqa: E402
 from sitl.sensors import (G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_SIZE, G_VEL,  # noqa: E402
@@ -249,6 +249,7 @@ class LinkStats:
     non_finite_controls: int = 0
     heartbeats: int = 0
     replaced_connections: int = 0    # silent clients dropped for a new connection
+    exchanged_steps: int = 0         # steps stepped and answered by one compiled call (Px4Link.exchange)
     messages_by_type: dict = field(default_factory=dict)
     refused: dict = field(default_factory=dict)     # reason -> messages refused (module docstring)
 
@@ -394,7 +395,7 @@ class Px4Link:
     def __init__(self, airframe: Airframe, *, instance: int = 0, udp: bool = False, host: str = "127.0.0.1",
                  port: int | None = None, home: Home | None = None, sensor_config: SensorConfig = SensorConfig(),
                  step_us: int = DEFAULT_STEP_US, lockstep_timeout_s: float = 0.05,
-                 utc_start_us: int | None = None, battery_port: int | None = None, log=print):
+                 utc_start_us: int | None = None, battery_port: int | None = None, plant=None, log=print):
         if not 0 <= instance <= MAX_INSTANCE:
             raise ValueError(f"instance {instance}: expected 0..{MAX_INSTANCE}")
         if step_us <= 0:
@@ -415,6 +416,7 @@ class Px4Link:
         self._enc = Encoder()
         self._rx_payload = px4_wire.payload_buffer()
         self._rx_controls = np.zeros(16)
+        self._build_exchange(plant)
         self._warm_up_codec()
         self.stats = LinkStats()
         self.utc_start_us = int(time.time() * 1e6) if utc_start_us is None else int(utc_start_us)
@@ -455,6 +457,36 @@ class Px4Link:
                                    *self.sensors.records())
         self.sensors.reset()
         self._enc.seq = 0
+        if self.exchange_plant is not None:     # a frame after any HIL_SENSOR sent: falls back, touches nothing
+            outcome = self._exchange_kernel(np.frombuffer(frame, np.uint8), self._io, *self._exchange_records,
+                                            *self.sensors.records())
+            assert outcome == px4_exchange.FALL_BACK
+
+    def _build_exchange(self, plant) -> None:
+        """The compiled exchange for this plant's level (px4_exchange) and its records, built once;
+        none without a plant or for the mechanical level (rotor speeds, which PX4 does not send)."""
+        self.exchange_plant = None               # the plant ``exchange`` steps itself (mavlink_bridge.link)
+        self.exchange_compiled_s = 0.0           # clock time inside its compiled calls
+        self._exchange_kernel = px4_exchange.EXCHANGES.get(plant.fidelity) if plant is not None else None
+        if self._exchange_kernel is None:
+            return
+        a = self.actuators
+        if (plant.n_rotors, plant.n_servos) != (a.motor_channels.size, a.servo_channels.size):
+            raise ValueError(f"{self.airframe.path}: the plant has {plant.n_rotors} rotors and {plant.n_servos} "
+                             f"servos, the [px4] channels map {a.motor_channels.size} and {a.servo_channels.size}")
+        self.exchange_plant = plant
+        self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
+        self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
+        self._exchange_records = (
+            px4_exchange.Px4Wire(self._rx_payload, self._rx_controls, self._enc.out, self._enc._payload,
+                                 self._projection_origin, self.sensors.inputs),
+            px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max, self._throttle,
+                                   self._servo),
+            px4_exchange.PlantOperands(*plant.kernel_operands(self._servo)))
+        self._exchange_records = tuple(tuple(r) for r in self._exchange_records)   # as numba takes records
+        self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
+        self._io[[px4_exchange.X_DT_US, px4_exchange.X_SYSID, px4_exchange.X_COMPID]] = (
+            self.step_us, self._enc.sysid, self._enc.compid)
 
     # -- AutopilotLink -------------------------------------------------------------------------
     @property
@@ -496,9 +528,7 @@ class Px4Link:
         if not self._connected:
             return
         o = plant.outputs
-        if self.battery is not None:
-            n = plant.n_rotors
-            self.battery.publish_battery(plant.time_us, *o.prop[n:n + 4].tolist())
+        self._publish_battery(plant)
         t = self._px4_time(plant.time_us)
         state_due = self._state_due(t)
         enc, sensors = self._enc, self.sensors
@@ -509,11 +539,20 @@ class Px4Link:
                                        sensors.inputs, params, state)
         if r < 0:
             raise ValueError(_not_finite(plant.truth()))
-        result = r >> 16
-        sensors.service(result)
-        gps = bool(result & HAS_FIX)
-        enc.seq = (enc.seq + 1 + gps + state_due) & 0xFF
-        self._sent(t, r & 0xFFFF, gps, state_due)
+        self._send_frames(t, r >> 16, r & 0xFFFF, state_due)
+
+    def _publish_battery(self, plant) -> None:
+        if self.battery is not None:
+            n = plant.n_rotors
+            self.battery.publish_battery(plant.time_us, *plant.outputs.prop[n:n + 4].tolist())
+
+    def _send_frames(self, t: int, sensor_result: int, end: int, state_due: bool) -> None:
+        """After frames_from_plant wrote a step's frames to enc.out[:end]: serve the sensor suite,
+        number the frames, count and send them."""
+        self.sensors.service(sensor_result)
+        gps = bool(sensor_result & HAS_FIX)
+        self._enc.seq = (self._enc.seq + 1 + gps + state_due) & 0xFF
+        self._sent(t, end, gps, state_due)
 
     def _px4_time(self, plant_time_us: int) -> int:
         """PX4 time of a plant time: sim time since the session started, increasing (§1.8.1)."""
@@ -544,14 +583,25 @@ class Px4Link:
             self._end_session("PX4 closed the connection")
 
     def next_step(self) -> StepRequest | None:
+        return self._step_or_exchange(None)
+
+    def exchange(self, plant, clock):
+        """One lockstep exchange (mavlink_bridge.link): when PX4's bytes are the common case, one
+        compiled call (px4_exchange) adopts its controls, steps ``plant`` (the one the link was built
+        with), and writes the frames, which are sent: EXCHANGED. Anything else returns what next_step
+        does, with the bytes handled as next_step handles them. ``clock``: what the daemon loop times
+        with; the compiled calls' time goes to ``exchange_compiled_s``."""
+        return self._step_or_exchange((plant, clock) if plant is self.exchange_plant else None)
+
+    def _step_or_exchange(self, exchange):
         try:
-            return self._next_step()
+            return self._next_step(exchange)
         except (OSError, ValueError):
             if self._closed:          # closed from another thread while waiting (shutdown)
                 return None
             raise
 
-    def _next_step(self) -> StepRequest | None:
+    def _next_step(self, exchange=None):
         while not self._closed:
             if not self._connected:
                 if not self.transport.accept(0.2):
@@ -561,7 +611,11 @@ class Px4Link:
                 self.stats.sessions += 1
                 self.log(f"PX4 connected on {self.endpoint.split(' ')[0]}; plant reset on the ground")
                 return StepRequest(self.actuators.idle(), self.step_us, reset=True)
-            if not self._receive_for_step():
+            received = self._receive_for_step(exchange if exchange is not None and
+                                              self._prepare_exchange(exchange[0]) else None)
+            if received is EXCHANGED:
+                return EXCHANGED
+            if not received:
                 continue
             reset, self._pending_reset = self._pending_reset, False
             return StepRequest(self._current_commands(), self.step_us, reset=reset)
@@ -618,9 +672,11 @@ class Px4Link:
             self._connected = False
 
     # -- receiving -----------------------------------------------------------------------------
-    def _receive_for_step(self) -> bool:
+    def _receive_for_step(self, exchange=None):
         """Read what PX4 sent; in lockstep wait (bounded) for the answer to our last HIL_SENSOR.
-        False when the session ended."""
+        False when the session ended. With ``exchange`` (plant, clock; _prepare_exchange filled
+        the call's scalars), bytes that are the common case go to the compiled exchange instead:
+        EXCHANGED; once bytes have not been, the rest of the step is read as without it."""
         must_wait = self._lockstep and self._sent_time_us > 0
         deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
         while True:
@@ -634,6 +690,10 @@ class Px4Link:
                 return False
             if data:
                 self._last_rx_wall = time.monotonic()
+                if exchange is not None:
+                    if self._exchange_bytes(data, *exchange):
+                        return EXCHANGED
+                    exchange = None
                 self._handle_bytes(data)
                 if not self._connected and not self.udp:
                     return False
@@ -656,6 +716,66 @@ class Px4Link:
             self._end_session(f"no message for {UDP_PEER_TIMEOUT_S:.0f} s")
             return True           # UDP keeps streaming; the reset is pending
         return True
+
+    def _prepare_exchange(self, plant) -> bool:
+        """Whether this step may be exchanged by compiled code (lockstep engaged, no reset pending,
+        no partial frame in pymavlink, no plant fault acting on the commands, PX4 time increasing),
+        and then the exchange's scalars into self._io."""
+        if not (self._lockstep and self._sent_time_us > 0 and self._origin_us is not None) or self._pending_reset \
+                or self._parser.buf_len() or plant.faults_active:
+            return False
+        plant_us = plant.time_us + self.step_us
+        t = plant_us - self._origin_us
+        if t <= self._sent_time_us:
+            return False                       # the Python path raises (_px4_time)
+        x = px4_exchange
+        io = self._io
+        io[x.X_SENT_US], io[x.X_ANSWERED_US], io[x.X_PLANT_US], io[x.X_PX4_US] = (
+            self._sent_time_us, self._answered_time_us, plant_us, t)
+        io[x.X_UTC_OFFSET_US], io[x.X_STATE_DUE], io[x.X_SEQ] = (
+            self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
+        return True
+
+    def _exchange_bytes(self, data: bytes, plant, clock) -> bool:
+        """The compiled exchange of PX4's bytes (px4_exchange); False when they are not the common
+        case (nothing touched). On a refused step the controls are adopted and the plant raises as
+        Plant.step does; on a non-finite reading, as publish_plant does."""
+        x = px4_exchange
+        t0 = clock()
+        try:
+            outcome = self._exchange_kernel(np.frombuffer(data, np.uint8), self._io, *self._exchange_records,
+                                            *self.sensors.records())
+        except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
+            self.exchange_compiled_s += clock() - t0
+            self._adopt_exchanged(self._io.tolist())
+            plant.refuse_half_step(e, self._throttle, self._servo)     # raises PlantDiverged
+        self.exchange_compiled_s += clock() - t0
+        if outcome == x.FALL_BACK:
+            return False
+        io = self._io.tolist()
+        self._adopt_exchanged(io)
+        plant.finish_step(io[x.X_STATUS], self.step_us, self._throttle, self._servo)
+        if outcome == x.NOT_FINITE:
+            raise ValueError(_not_finite(plant.truth()))
+        self._publish_battery(plant)
+        self._send_frames(io[x.X_PX4_US], io[x.X_SENSOR_RESULT], io[x.X_END], bool(io[x.X_STATE_DUE]))
+        self.stats.exchanged_steps += 1
+        return True
+
+    def _adopt_exchanged(self, io: list) -> None:
+        """What _handle_actuators does for the frames the compiled exchange adopted."""
+        x, stats = px4_exchange, self.stats
+        frames = io[x.X_FRAMES]
+        stats.actuator_messages += frames
+        stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) \
+            + frames
+        if io[x.X_NON_FINITE]:
+            self.actuators.non_finite += io[x.X_NON_FINITE]
+            stats.non_finite_controls += io[x.X_NON_FINITE]
+        self._controls = self._exchanged_commands
+        self._armed = bool(io[x.X_MODE] & MODE_ARMED)
+        self._answered_time_us = io[x.X_ANSWERED_US]
+        self._controls_time_us = self._sent_time_us
 
     def _fast_actuators(self, data: bytes) -> int:
         """Decode the whole, valid, unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames at the start of
