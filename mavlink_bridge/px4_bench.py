@@ -4,7 +4,9 @@ The lockstep partner is the fake PX4's echo responder in a subprocess (so that i
 not compete with the daemon for the GIL); it answers every HIL_SENSOR at once. The daemon's own time
 per step is the CPU time of the daemon thread inside ``link.next_step`` and ``link.publish`` (receive,
 decode, sensors, encode, send, and the kernel's cost of the blocking wait itself); the partner's work
-is not in it, and the plant's step is measured apart. Steps/s and the real-time factor are wall-clock
+is not in it, and the plant's step is measured apart. The link is built with the plant, so it steps
+it in one compiled call per exchange (px4_exchange): that call's time counts as the plant's
+(sitl.daemon.run_loop), the rest of ``link.exchange`` as the daemon's. Steps/s and the real-time factor are wall-clock
 figures of the whole loop, partner included.
 
 Where the partner runs changes these figures by a factor of two on a virtual machine: on the daemon's
@@ -79,7 +81,7 @@ def lockstep_run(airframe_path, steps: int, daemon_cpu: int | None = None, partn
     plant = Plant(airframe, home_altitude_m=home.alt_m)
     plant.warm_up()
     link = Px4Link(airframe, port=0, home=home, sensor_config=SensorConfig(magnetic_year=2026.9),
-                   lockstep_timeout_s=1.0, log=lambda s: None)
+                   lockstep_timeout_s=1.0, plant=plant, log=lambda s: None)
     stats = LoopStats()
     marks: dict = {}
 

@@ -529,8 +529,10 @@ def _compile_main(airframe_name: str, stack: str) -> int:
     from .daemon import make_link
     from .plant import Plant
     airframe = load_airframe(resolve_airframe_path(airframe_name))
-    Plant(airframe).warm_up()
-    make_link(stack, airframe, port=0, log=lambda s: None).close()      # its codec and sensors
+    plant = Plant(airframe)
+    plant.warm_up()
+    kw = {"plant": plant} if stack == "px4" else {}                    # PX4's exchange steps this plant
+    make_link(stack, airframe, port=0, log=lambda s: None, **kw).close()      # its codec and sensors
     return 0
 
 

@@ -129,13 +129,18 @@ def _compile_propulsion(airframe, fidelity: str) -> None:
     propulsion.sector_average(0.5, 16.0, 1.0, 0.1, 1e-4, 1e-3, 0.0, 200)
 
 
-def _compile_link(airframe, link: str) -> None:
+def _compile_link(airframe, fidelity: str, link: str) -> None:
     """Build the link on an ephemeral loopback port and close it: its constructor compiles its codec
-    and sensors before it listens (Px4Link, ArduPilotJsonLink)."""
+    and sensors before it listens (Px4Link, ArduPilotJsonLink), and PX4's its exchange with this
+    fidelity's plant (px4_exchange; the plant's step kernel with it, where this process gets to it
+    first)."""
     from .daemon import make_link
     if link == "px4":
+        from .plant import Plant
         from .sensors import Home
-        make_link("px4", airframe, port=0, home=Home.from_env(), log=lambda *a: None).close()
+        home = Home.from_env()
+        plant = Plant(airframe, fidelity=fidelity, home_altitude_m=home.alt_m)
+        make_link("px4", airframe, port=0, home=home, plant=plant, log=lambda *a: None).close()
     elif link == "ardupilot":
         make_link("ardupilot", airframe, port=0, log=lambda *a: None).close()
 
@@ -156,7 +161,7 @@ def main(argv: list[str]) -> int:
     announce_compiles(lambda line: print(f"  (second core) {line.strip()}", file=sys.stderr, flush=True))
     airframe = load_airframe(airframe_path)
     for stage, job in (("propulsion", lambda: _compile_propulsion(airframe, fidelity)),
-                       ("link", lambda: _compile_link(airframe, link))):
+                       ("link", lambda: _compile_link(airframe, fidelity, link))):
         job()
         print(f"ready {stage}", flush=True)
     return 0

@@ -26,17 +26,22 @@ def test_numba_cache_dir_is_the_keyed_folder_whatever_is_imported_first(first_im
 
 def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
     """A PX4 that connects and then hears nothing for a second prints "poll timeout" (a cold
-    compile of the codec took 4 s): everything a step runs is compiled by the time the port is open."""
-    probe = ("from mavlink_bridge import px4_wire; from sitl import sensors; from mavlink_bridge.px4 import Px4Link;"
+    compile of the codec took 4 s): everything a step runs is compiled by the time the port is open,
+    the exchange of the plant's level with it, and no other level's."""
+    probe = ("from mavlink_bridge import px4_exchange, px4_wire; from sitl import sensors;"
+             "from mavlink_bridge.px4 import Px4Link; from sitl.plant import Plant;"
              "from sitl.airframe import load_airframe, resolve_airframe_path;"
-             "link = Px4Link(load_airframe(resolve_airframe_path('tricopter')), port=0, log=lambda s: None);"
+             "airframe = load_airframe(resolve_airframe_path('tricopter'));"
+             "link = Px4Link(airframe, port=0, plant=Plant(airframe), log=lambda s: None);"
              "fs = [px4_wire.encode_hil_sensor, px4_wire.encode_hil_state_quaternion,"
              "      px4_wire.decode_actuator_controls, px4_wire.map_actuators, px4_wire.encode_hil_gps,"
-             "      px4_wire.frames_from_plant, sensors.sensor_step, sensors.readings_finite];"
-             "print([f.__name__ for f in fs if not f.signatures]); link.close()")
+             "      px4_wire.frames_from_plant, sensors.sensor_step, sensors.readings_finite,"
+             "      px4_exchange.exchange_switching];"
+             "print([f.__name__ for f in fs if not f.signatures],"
+             "      sorted(k for k, f in px4_exchange.EXCHANGES.items() if f.signatures)); link.close()")
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    assert out.stdout.strip() == "[] ['switching']"
 
 
 def test_ardupilot_link_has_its_per_step_code_compiled_before_it_listens():
