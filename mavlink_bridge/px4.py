@@ -466,7 +466,7 @@ class Px4Link:
         """The compiled exchange for this plant's level (px4_exchange) and its records, built once;
         none without a plant or for the mechanical level (rotor speeds, which PX4 does not send)."""
         self.exchange_plant = None               # the plant ``exchange`` steps itself (mavlink_bridge.link)
-        self.exchange_compiled_s = 0.0           # clock time inside its compiled calls
+        self.exchange_compiled_s = 0.0           # wall time inside its compiled calls
         self._exchange_kernel = px4_exchange.EXCHANGES.get(plant.fidelity) if plant is not None else None
         if self._exchange_kernel is None:
             return
@@ -585,13 +585,13 @@ class Px4Link:
     def next_step(self) -> StepRequest | None:
         return self._step_or_exchange(None)
 
-    def exchange(self, plant, clock):
+    def exchange(self, plant):
         """One lockstep exchange (mavlink_bridge.link): when PX4's bytes are the common case, one
         compiled call (px4_exchange) adopts its controls, steps ``plant`` (the one the link was built
         with), and writes the frames, which are sent: EXCHANGED. Anything else returns what next_step
-        does, with the bytes handled as next_step handles them. ``clock``: what the daemon loop times
-        with; the compiled calls' time goes to ``exchange_compiled_s``."""
-        return self._step_or_exchange((plant, clock) if plant is self.exchange_plant else None)
+        does, with the bytes handled as next_step handles them. The compiled calls' wall time goes to
+        ``exchange_compiled_s``."""
+        return self._step_or_exchange(plant if plant is self.exchange_plant else None)
 
     def _step_or_exchange(self, exchange):
         try:
@@ -612,7 +612,7 @@ class Px4Link:
                 self.log(f"PX4 connected on {self.endpoint.split(' ')[0]}; plant reset on the ground")
                 return StepRequest(self.actuators.idle(), self.step_us, reset=True)
             received = self._receive_for_step(exchange if exchange is not None and
-                                              self._prepare_exchange(exchange[0]) else None)
+                                              self._prepare_exchange(exchange) else None)
             if received is EXCHANGED:
                 return EXCHANGED
             if not received:
@@ -674,8 +674,8 @@ class Px4Link:
     # -- receiving -----------------------------------------------------------------------------
     def _receive_for_step(self, exchange=None):
         """Read what PX4 sent; in lockstep wait (bounded) for the answer to our last HIL_SENSOR.
-        False when the session ended. With ``exchange`` (plant, clock; _prepare_exchange filled
-        the call's scalars), bytes that are the common case go to the compiled exchange instead:
+        False when the session ended. With ``exchange`` (the plant; _prepare_exchange filled the
+        call's scalars), bytes that are the common case go to the compiled exchange instead:
         EXCHANGED; once bytes have not been, the rest of the step is read as without it."""
         must_wait = self._lockstep and self._sent_time_us > 0
         deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
@@ -691,7 +691,7 @@ class Px4Link:
             if data:
                 self._last_rx_wall = time.monotonic()
                 if exchange is not None:
-                    if self._exchange_bytes(data, *exchange):
+                    if self._exchange_bytes(data, exchange):
                         return EXCHANGED
                     exchange = None
                 self._handle_bytes(data)
@@ -736,20 +736,20 @@ class Px4Link:
             self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
         return True
 
-    def _exchange_bytes(self, data: bytes, plant, clock) -> bool:
+    def _exchange_bytes(self, data: bytes, plant) -> bool:
         """The compiled exchange of PX4's bytes (px4_exchange); False when they are not the common
         case (nothing touched). On a refused step the controls are adopted and the plant raises as
         Plant.step does; on a non-finite reading, as publish_plant does."""
         x = px4_exchange
-        t0 = clock()
+        t0 = time.perf_counter()
         try:
             outcome = self._exchange_kernel(np.frombuffer(data, np.uint8), self._io, *self._exchange_records,
                                             *self.sensors.records())
         except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
-            self.exchange_compiled_s += clock() - t0
+            self.exchange_compiled_s += time.perf_counter() - t0
             self._adopt_exchanged(self._io.tolist())
             plant.refuse_half_step(e, self._throttle, self._servo)     # raises PlantDiverged
-        self.exchange_compiled_s += clock() - t0
+        self.exchange_compiled_s += time.perf_counter() - t0
         if outcome == x.FALL_BACK:
             return False
         io = self._io.tolist()

@@ -531,8 +531,8 @@ def _compile_main(airframe_name: str, stack: str) -> int:
     airframe = load_airframe(resolve_airframe_path(airframe_name))
     plant = Plant(airframe)
     plant.warm_up()
-    kw = {"plant": plant} if stack == "px4" else {}                    # PX4's exchange steps this plant
-    make_link(stack, airframe, port=0, log=lambda s: None, **kw).close()      # its codec and sensors
+    # both links step this plant in one compiled exchange: compiled here with it
+    make_link(stack, airframe, port=0, plant=plant, log=lambda s: None).close()      # codec, sensors, exchange
     return 0
 
 

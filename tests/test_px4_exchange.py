@@ -131,7 +131,7 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None):
                 # PX4's answer to the first HIL_SENSOR is in the socket: lockstep from the second step
                 # on, whatever the timing of the two threads
                 assert px4.first_answer.wait(30)
-            req = link.exchange(plant, time.thread_time) if exchange else link.next_step()
+            req = link.exchange(plant) if exchange else link.next_step()
             top = max(top, -plant.x[2])
             if req is EXCHANGED:
                 exchanged += 1
