@@ -102,6 +102,8 @@ class _Px4StandIn(threading.Thread):
                         previous = m.time_usec
                         k += 1
                         self.first_answer.set()
+        except (ConnectionResetError, BrokenPipeError):
+            pass                          # the link closed with our last answer unread: the end of the run
         except BaseException as e:        # noqa: BLE001 - reported by the test
             self.error = e
             self.first_answer.set()
