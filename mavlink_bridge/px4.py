@@ -486,7 +486,7 @@ class Px4Link:
         self._exchange_records = tuple(tuple(r) for r in self._exchange_records)   # as numba takes records
         self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
         self._io[[px4_exchange.X_DT_US, px4_exchange.X_SYSID, px4_exchange.X_COMPID]] = (
-            self.step_us, self._enc.sysid, self._enc.compid)
+            self.step_us, self._enc.sysid, self._enc.compid)     # the link's constants
 
     # -- AutopilotLink -------------------------------------------------------------------------
     @property
@@ -728,12 +728,8 @@ class Px4Link:
         t = plant_us - self._origin_us
         if t <= self._sent_time_us:
             return False                       # the Python path raises (_px4_time)
-        x = px4_exchange
-        io = self._io
-        io[x.X_SENT_US], io[x.X_ANSWERED_US], io[x.X_PLANT_US], io[x.X_PX4_US] = (
-            self._sent_time_us, self._answered_time_us, plant_us, t)
-        io[x.X_UTC_OFFSET_US], io[x.X_STATE_DUE], io[x.X_SEQ] = (
-            self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
+        self._io[:px4_exchange.X_INPUTS] = (self._sent_time_us, self._answered_time_us, plant_us, t,
+                                            self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
         return True
 
     def _exchange_bytes(self, data: bytes, plant) -> bool:

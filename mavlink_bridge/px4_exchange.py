@@ -44,15 +44,16 @@ from sitl.rigid_body import B_GRAVITY
 
 MODE_ARMED = 128                     # MAV_MODE_FLAG_SAFETY_ARMED
 
-# io: the exchange's scalars (int64)
+# io: the exchange's scalars (int64); the first X_INPUTS are set before every call, in this order
 X_SENT_US = 0          # in: time_usec of the newest HIL_SENSOR sent
 X_ANSWERED_US = 1      # in: time_usec of the controls adopted so far; out: of the last frame adopted
-X_DT_US = 2            # in: the step
-X_PLANT_US = 3         # in: the plant's time after the step
-X_PX4_US = 4           # in: its PX4 time (HIL_SENSOR time_usec)
-X_UTC_OFFSET_US = 5    # in: added to a fix's sim time for HIL_GPS
-X_STATE_DUE = 6        # in: 1 when HIL_STATE_QUATERNION is due
-X_SEQ = 7              # in: the first frame's sequence number
+X_PLANT_US = 2         # in: the plant's time after the step
+X_PX4_US = 3           # in: its PX4 time (HIL_SENSOR time_usec)
+X_UTC_OFFSET_US = 4    # in: added to a fix's sim time for HIL_GPS
+X_STATE_DUE = 5        # in: 1 when HIL_STATE_QUATERNION is due
+X_SEQ = 6              # in: the first frame's sequence number
+X_INPUTS = 7
+X_DT_US = 7            # in, the link's constants: the step
 X_SYSID = 8            # in
 X_COMPID = 9           # in
 X_FRAMES = 10          # out: HIL_ACTUATOR_CONTROLS frames adopted
