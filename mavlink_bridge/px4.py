@@ -458,8 +458,7 @@ class Px4Link:
         self.sensors.reset()
         self._enc.seq = 0
         if self.exchange_plant is not None:     # a frame after any HIL_SENSOR sent: falls back, touches nothing
-            outcome = self._exchange_kernel(np.frombuffer(frame, np.uint8), self._io, *self._exchange_records,
-                                            *self.sensors.records())
+            outcome = self._exchange_kernel(np.frombuffer(frame, np.uint8), self._exchange_records)
             assert outcome == px4_exchange.FALL_BACK
 
     def _build_exchange(self, plant) -> None:
@@ -477,14 +476,17 @@ class Px4Link:
         self.exchange_plant = plant
         self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
         self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
-        self._exchange_records = (
-            px4_exchange.Px4Wire(self._rx_payload, self._rx_controls, self._enc.out, self._enc._payload,
-                                 self._projection_origin, self.sensors.inputs),
-            px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max, self._throttle,
-                                   self._servo),
-            px4_exchange.PlantOperands(*plant.kernel_operands(self._servo)))
-        self._exchange_records = tuple(tuple(r) for r in self._exchange_records)   # as numba takes records
         self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
+        self._exchange_sensor_records = self.sensors.records()
+        self._exchange_records = px4_exchange.ExchangeRecords(
+            self._io,
+            tuple(px4_exchange.Px4Wire(self._rx_payload, self._rx_controls, self._enc.out, self._enc._payload,
+                                       self._projection_origin, self.sensors.inputs)),
+            tuple(px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max,
+                                         self._throttle, self._servo)),
+            tuple(px4_exchange.PlantOperands(*plant.kernel_operands(self._servo))),
+            *self._exchange_sensor_records)
+        px4_exchange.set_sensor_records(self._exchange_records, *self._exchange_sensor_records)   # compiled now
         self._io[[px4_exchange.X_DT_US, px4_exchange.X_SYSID, px4_exchange.X_COMPID]] = (
             self.step_us, self._enc.sysid, self._enc.compid)     # the link's constants
 
@@ -737,10 +739,13 @@ class Px4Link:
         case (nothing touched). On a refused step the controls are adopted and the plant raises as
         Plant.step does; on a non-finite reading, as publish_plant does."""
         x = px4_exchange
+        sensor_records = self.sensors.records()
+        if sensor_records is not self._exchange_sensor_records:      # the suite rebuilt them
+            x.set_sensor_records(self._exchange_records, *sensor_records)
+            self._exchange_sensor_records = sensor_records
         t0 = time.perf_counter()
         try:
-            outcome = self._exchange_kernel(np.frombuffer(data, np.uint8), self._io, *self._exchange_records,
-                                            *self.sensors.records())
+            outcome = self._exchange_kernel(np.frombuffer(data, np.uint8), self._exchange_records)
         except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
             self.exchange_compiled_s += time.perf_counter() - t0
             self._adopt_exchanged(self._io.tolist())

@@ -17,12 +17,17 @@ one compiled function of this module, which, when they are the common case, does
      calls it.
 Python then sends the frames and updates the counters (Px4Link._exchange_bytes).
 
-The records it takes (numba named tuples, passed from Python as plain tuples of their fields):
+What it reads and writes besides the bytes is one ExchangeRecords, built once per link, whose
+fields are records (numba named tuples, stored as plain tuples of their fields):
   ``io``        int64 array of the exchange's scalars (X_* layout below), in and out
-  Px4Wire       the link's byte buffers and the projection origin
-  Actuators     the [px4] channel map and the command arrays it writes
-  PlantOperands what the plant's kernel takes besides the commands (Plant.kernel_operands)
-  the sensor suite's (SensorParams, SensorState) records (SensorSuite.records)
+  ``wire``      Px4Wire: the link's byte buffers and the projection origin
+  ``actuators`` Actuators: the [px4] channel map and the command arrays it writes
+  ``plant``     PlantOperands: what the plant's kernel takes besides the commands (Plant.kernel_operands)
+  ``sensor_params``, ``sensor_state``: the sensor suite's records (SensorSuite.records; a new suite
+                state is set with set_sensor_records)
+It is a numba structure (a StructRef) rather than arguments because numba types and unboxes every
+argument of a call from Python: the 32 arrays of these records cost 6 us a call (hot caches), the
+one structure about 1.5 us.
 
 numba caches no function that takes another compiled function as an argument, so ``_exchange``
 takes the level's step kernel as its first argument and a two-line wrapper per level, which names
@@ -35,7 +40,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 
 from mavlink_bridge.px4_wire import decode_actuator_controls, frames_from_plant, map_actuators
 from sitl.kernel import (D_RHO, STEP_OK, step_averaged, step_first_order, step_switching, substep_count,
@@ -103,6 +109,36 @@ class PlantOperands(NamedTuple):
     home_alt: float
 
 
+@structref.register
+class ExchangeRecordsType(types.StructRef):
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(typ)) for name, typ in fields)
+
+
+class ExchangeRecords(structref.StructRefProxy):
+    """What one link's exchange reads and writes (module docstring): ExchangeRecords(io, wire,
+    actuators, plant, sensor_params, sensor_state), each record a plain tuple of its fields."""
+
+    def __new__(cls, *fields):
+        return _new_records(*fields)         # numba's own constructor would compile in every process
+
+
+structref.define_proxy(ExchangeRecords, ExchangeRecordsType,
+                       ["io", "wire", "actuators", "plant", "sensor_params", "sensor_state"])
+
+
+@njit(cache=True)
+def _new_records(io, wire, actuators, plant, sensor_params, sensor_state):
+    return ExchangeRecords(io, wire, actuators, plant, sensor_params, sensor_state)
+
+
+@njit(cache=True)
+def set_sensor_records(records, sensor_params, sensor_state):
+    """The sensor suite's records after it rebuilt them (SensorSuite.reset, a grown GPS delay line)."""
+    records.sensor_params = sensor_params
+    records.sensor_state = sensor_state
+
+
 @njit(cache=True)
 def _answers_newest(rx, io, wire):
     """Step 1 of the module docstring: whether rx holds only whole, valid HIL_ACTUATOR_CONTROLS
@@ -119,10 +155,11 @@ def _answers_newest(rx, io, wire):
 
 
 @njit(cache=True, inline="always")     # as an argument the kernel would be an address: uncacheable
-def _exchange(step_kernel, rx, io, wire, actuators, plant, sensor_params, sensor_state):
-    """One exchange (module docstring) with the plant's level kernel step_kernel; returns FALL_BACK,
-    STEPPED, PLANT_REFUSED or NOT_FINITE, the details in io."""
-    wire, actuators, plant = Px4Wire(*wire), Actuators(*actuators), PlantOperands(*plant)
+def _exchange(step_kernel, rx, records):
+    """One exchange of the bytes rx (module docstring) with the plant's level kernel step_kernel;
+    returns FALL_BACK, STEPPED, PLANT_REFUSED or NOT_FINITE, the details in records.io."""
+    io, wire, actuators = records.io, Px4Wire(*records.wire), Actuators(*records.actuators)
+    plant = PlantOperands(*records.plant)
     if not _answers_newest(rx, io, wire):
         return FALL_BACK
     n, pos, frames, bad, time_usec, mode = rx.size, 0, 0, 0, 0, 0
@@ -143,7 +180,7 @@ def _exchange(step_kernel, rx, io, wire, actuators, plant, sensor_params, sensor
     r = frames_from_plant(wire.out, wire.tx_payload, io[X_SEQ], io[X_SYSID], io[X_COMPID], io[X_PLANT_US],
                           io[X_PX4_US], io[X_UTC_OFFSET_US], io[X_STATE_DUE] != 0, state.x, out.accel_ned,
                           params.body[B_GRAVITY], plant.home_alt, plant.wind_ned, out.diag[D_RHO], wire.origin,
-                          wire.sensor_inputs, sensor_params, sensor_state)
+                          wire.sensor_inputs, records.sensor_params, records.sensor_state)
     if r < 0:
         return NOT_FINITE
     io[X_SENSOR_RESULT], io[X_END] = r >> 16, r & 0xFFFF
@@ -151,18 +188,18 @@ def _exchange(step_kernel, rx, io, wire, actuators, plant, sensor_params, sensor
 
 
 @njit(cache=True)
-def exchange_first_order(rx, io, wire, actuators, plant, sensor_params, sensor_state):
-    return _exchange(step_first_order, rx, io, wire, actuators, plant, sensor_params, sensor_state)
+def exchange_first_order(rx, records):
+    return _exchange(step_first_order, rx, records)
 
 
 @njit(cache=True)
-def exchange_averaged(rx, io, wire, actuators, plant, sensor_params, sensor_state):
-    return _exchange(step_averaged, rx, io, wire, actuators, plant, sensor_params, sensor_state)
+def exchange_averaged(rx, records):
+    return _exchange(step_averaged, rx, records)
 
 
 @njit(cache=True)
-def exchange_switching(rx, io, wire, actuators, plant, sensor_params, sensor_state):
-    return _exchange(step_switching, rx, io, wire, actuators, plant, sensor_params, sensor_state)
+def exchange_switching(rx, records):
+    return _exchange(step_switching, rx, records)
 
 
 # by fidelity (not mechanical: PX4 cannot command rotor speeds)
