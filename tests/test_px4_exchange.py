@@ -1,5 +1,5 @@
 """Px4Link.exchange (one compiled call from PX4's bytes to the step's frames, px4_exchange) against
-the Python path it replaces (next_step, Plant.step, publish_plant), over a real TCP socket on
+the Python path it replaces (next_step, Plant.step, publish_plant), over real TCP and UDP sockets on
 127.0.0.1 with a PX4 stand-in that answers every HIL_SENSOR: the same bytes to PX4, the same plant
 state and the same counters through a take-off with GPS and state frames, clipped, disarmed and
 non-finite controls, two frames in one read, and the cases that must fall back to the Python path
@@ -29,7 +29,7 @@ from sitl.sensors import Home, SensorConfig  # noqa: E402
 STEPS = 1200                      # 4.8 s: 48 GPS fixes, ~960 state frames
 # answer k (to the k-th HIL_SENSOR) -> what the stand-in sends instead of one frame
 HEARTBEAT_FIRST, HEARTBEAT_AFTER, FUTURE, STALE, SPLIT, TWO_FRAMES, INTERVAL = 200, 250, 300, 350, 400, 450, 500
-FALL_BACKS = 6                    # all of them but TWO_FRAMES
+FALL_BACKS = 6                    # all of them but TWO_FRAMES (UDP: and HEARTBEAT_AFTER, see _Px4StandIn)
 
 
 def _controls(k: int, n: int = 16) -> list[float]:
@@ -46,12 +46,19 @@ def _controls(k: int, n: int = 16) -> list[float]:
 
 
 class _Px4StandIn(threading.Thread):
-    """Connects like PX4 and answers each HIL_SENSOR with HIL_ACTUATOR_CONTROLS at its time_usec
-    (disarmed for the first 20), recording every byte it receives."""
+    """Connects like PX4 (TCP), or binds its port (UDP), and answers each HIL_SENSOR with
+    HIL_ACTUATOR_CONTROLS at its time_usec (disarmed for the first 20), recording every byte it
+    receives. Over UDP a second HEARTBEAT means a restarted PX4 (a reset), so it sends only one."""
 
-    def __init__(self, address):
+    def __init__(self, udp: bool):
         super().__init__(daemon=True)
-        self.address = address
+        self.udp = udp
+        self.address = None                       # TCP: the link's, set before start()
+        if udp:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1", 0))
+            self.sock.settimeout(0.2)
+        self.stop = threading.Event()
         self.received = bytearray()
         self.first_answer = threading.Event()
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -67,7 +74,7 @@ class _Px4StandIn(threading.Thread):
         heartbeat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(self.mav)
         if k == HEARTBEAT_FIRST:
             return [heartbeat + frame]
-        if k == HEARTBEAT_AFTER:
+        if k == HEARTBEAT_AFTER and not self.udp:
             return [frame + heartbeat]
         if k == FUTURE:
             return [self.frame(t + 10_000_000, k) + frame]
@@ -84,24 +91,40 @@ class _Px4StandIn(threading.Thread):
             return [interval + frame]
         return [frame]
 
+    def _datagrams(self):
+        """(bytes, send) as they come, until the link closes (TCP) or stop is set (UDP)."""
+        if self.udp:
+            with self.sock:
+                while True:
+                    try:
+                        data, peer = self.sock.recvfrom(65536)
+                    except socket.timeout:
+                        if self.stop.is_set():
+                            return                       # and everything the link sent has been read
+                        continue
+                    yield data, lambda chunk, peer=peer: self.sock.sendto(chunk, peer)
+            return
+        with socket.create_connection(self.address, timeout=30) as sock:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            while data := sock.recv(65536):
+                yield data, sock.sendall
+
     def run(self) -> None:
+        parser = mavlink.MAVLink(None)
+        k, previous = 0, 0
         try:
-            with socket.create_connection(self.address, timeout=30) as sock:
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                parser = mavlink.MAVLink(None)
-                k, previous = 0, 0
-                while data := sock.recv(65536):
-                    self.received += data
-                    for m in parser.parse_buffer(data) or []:
-                        if m.get_type() != "HIL_SENSOR":
-                            continue
-                        for i, chunk in enumerate(self.reply(k, m.time_usec, previous)):
-                            if i:
-                                time.sleep(0.05)         # the rest of a split frame, in a later read
-                            sock.sendall(chunk)
-                        previous = m.time_usec
-                        k += 1
-                        self.first_answer.set()
+            for data, send in self._datagrams():
+                self.received += data
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() != "HIL_SENSOR":
+                        continue
+                    for i, chunk in enumerate(self.reply(k, m.time_usec, previous)):
+                        if i:
+                            time.sleep(0.05)             # the rest of a split frame, in a later read
+                        send(chunk)
+                    previous = m.time_usec
+                    k += 1
+                    self.first_answer.set()
         except (ConnectionResetError, BrokenPipeError):
             pass                          # the link closed with our last answer unread: the end of the run
         except BaseException as e:        # noqa: BLE001 - reported by the test
@@ -109,17 +132,19 @@ class _Px4StandIn(threading.Thread):
             self.first_answer.set()
 
 
-def _fly(name: str, exchange: bool, fault_at: int | None = None):
+def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = False):
     airframe = load_airframe(resolve_airframe_path(name))
     home = Home()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
     plant.warm_up()
-    link = Px4Link(airframe, port=0, home=home, utc_start_us=1_765_000_000_000_000, lockstep_timeout_s=5.0,
+    px4 = _Px4StandIn(udp)
+    link = Px4Link(airframe, udp=udp, port=px4.sock.getsockname()[1] if udp else 0, home=home,
+                   utc_start_us=1_765_000_000_000_000, lockstep_timeout_s=5.0,
                    sensor_config=SensorConfig(magnetic_year=2026.9, seed=3), plant=plant if exchange else None,
                    log=lambda s: None)
     compiled = list(px4_exchange.EXCHANGES.values())
     signatures = [len(f.signatures) for f in compiled]
-    px4 = _Px4StandIn(link.transport.address)
+    px4.address = None if udp else link.transport.address
     px4.start()
     exchanged, top = 0, 0.0
     try:
@@ -129,9 +154,10 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None):
             if k == fault_at:                       # a motor fails: Plant.step applies it, in Python
                 plant.faults.motor_failed[0] = True
                 plant.update_faults()
-            if k == 1:
-                # PX4's answer to the first HIL_SENSOR is in the socket: lockstep from the second step
-                # on, whatever the timing of the two threads
+            if k == (0 if udp else 1):
+                # PX4's answer to the first HIL_SENSOR (UDP: sent at t = 0; TCP: after the first step,
+                # the connection's) is in the socket: lockstep from the next step on, whatever the
+                # timing of the two threads
                 assert px4.first_answer.wait(30)
             req = link.exchange(plant) if exchange else link.next_step()
             top = max(top, -plant.x[2])
@@ -145,35 +171,39 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None):
         assert [len(f.signatures) for f in compiled] == signatures   # compiled before the port opened
     finally:
         link.close()
+        px4.stop.set()
         px4.join(10)
     assert px4.error is None
     assert exchanged == link.stats.exchanged_steps
     return bytes(px4.received), link, plant, top
 
 
-@pytest.mark.parametrize("name", ["quad_x", "tricopter"])
-def test_the_exchange_sends_the_bytes_of_the_python_path(name):
-    python_bytes, python_link, python_plant, _ = _fly(name, exchange=False)
-    exchange_bytes, link, plant, top_m = _fly(name, exchange=True)
+@pytest.mark.parametrize("name, udp", [("quad_x", False), ("tricopter", False), ("quad_x", True)])
+def test_the_exchange_sends_the_bytes_of_the_python_path(name, udp):
+    python_bytes, python_link, python_plant, _ = _fly(name, exchange=False, udp=udp)
+    exchange_bytes, link, plant, top_m = _fly(name, exchange=True, udp=udp)
+    lockstep_from, fall_backs = (1, FALL_BACKS - 1) if udp else (2, FALL_BACKS)
     assert len(exchange_bytes) == len(python_bytes) and exchange_bytes == python_bytes
     assert np.array_equal(plant.x, python_plant.x) and plant.time_us == python_plant.time_us == STEPS * 4000
     assert np.array_equal(plant.battery_state, python_plant.battery_state)
     assert top_m > 1.0                                        # it took off: the commands reached the plant
     # every step after lockstep engaged but the fall-backs went through the compiled call (a split
     # frame read whole under load is exchanged too)
-    assert STEPS - 2 - FALL_BACKS <= link.stats.exchanged_steps <= STEPS - 2 - FALL_BACKS + 1
+    assert STEPS - lockstep_from - fall_backs <= link.stats.exchanged_steps <= STEPS - lockstep_from - fall_backs + 1
     assert python_link.stats.exchanged_steps == 0 and link.exchange_compiled_s > 0
     stats = {k: v for k, v in vars(link.stats).items() if k != "exchanged_steps"}
     assert stats == {k: v for k, v in vars(python_link.stats).items() if k != "exchanged_steps"}
     assert link.refusals() == python_link.refusals() == {"future_time": 1, "stale_time": 1}
-    assert link.stats.non_finite_controls == 6 and link.stats.heartbeats == 2
-    assert link.stats.actuator_messages == STEPS - 1 + 3          # + the future, the stale and the extra frame
+    assert link.stats.non_finite_controls == 6 and link.stats.heartbeats == (1 if udp else 2)
+    # every HIL_SENSOR sent but the last answered (UDP: one at t = 0 too), + the future, the stale and the
+    # extra frame
+    assert link.stats.actuator_messages == STEPS - 1 + udp + 3
     assert link._state_interval_us == 8000                         # the SET_MESSAGE_INTERVAL was handled
     parser = mavlink.MAVLink(None)
     kinds: dict = {}
     for m in parser.parse_buffer(exchange_bytes):
         kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
-    assert kinds["HIL_SENSOR"] == STEPS and kinds["HIL_GPS"] > 40 and kinds["HIL_STATE_QUATERNION"] > STEPS // 2
+    assert kinds["HIL_SENSOR"] == STEPS + udp and kinds["HIL_GPS"] > 40 and kinds["HIL_STATE_QUATERNION"] > STEPS // 2
     assert "BAD_DATA" not in kinds
 
 
