@@ -77,6 +77,8 @@ STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
 SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
 SEND_TIMEOUT_S = 5.0
+MAX_DATAGRAM = 65536                         # a UDP payload is at most 65507 bytes
+RX_BUFFER = 16 * MAX_DATAGRAM                # what one read of the link's socket takes at the most
 _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
             "specific_force_frd_m_s2", "acceleration_ned_m_s2", "wind_ned_m_s")
 
@@ -303,8 +305,8 @@ class _Tcp:
                 if not select.select([], [self.conn], [], SEND_TIMEOUT_S)[1]:
                     raise OSError(f"PX4 read nothing for {SEND_TIMEOUT_S:.0f} s") from None
 
-    def recv(self, timeout_s: float) -> bytes | None:
-        """Bytes (maybe empty on timeout), or None when PX4 closed the connection."""
+    def recv_into(self, buf: memoryview, timeout_s: float) -> int | None:
+        """Bytes into buf: how many (0 on timeout), or None when PX4 closed the connection."""
         if timeout_s > 0 or self.watch_server:
             t0 = time.perf_counter()
             r, _, _ = select.select([self.conn, self.server] if self.watch_server else [self.conn], [], [],
@@ -312,14 +314,14 @@ class _Tcp:
             self.blocked_s += time.perf_counter() - t0
             self.newcomer = self.server in r
             if self.conn not in r:
-                return b""
+                return 0
         try:
-            data = self.conn.recv(65536)
+            n = self.conn.recv_into(buf)
         except BlockingIOError:
-            return b""
+            return 0
         except OSError:
             return None
-        return data if data else None
+        return n if n else None
 
     def drop(self) -> None:
         self.watch_server = self.newcomer = False
@@ -358,17 +360,19 @@ class _Udp:
             pass           # PX4 not bound yet: the datagram is lost, as with any UDP simulator
         return True
 
-    def recv(self, timeout_s: float) -> bytes:
+    def recv_into(self, buf: memoryview, timeout_s: float) -> int:
+        """The datagrams waiting, one after the other into buf (those that may not fit are left for
+        the next call): how many bytes."""
         if timeout_s > 0:
             t0 = time.perf_counter()
             r, _, _ = select.select([self.sock], [], [], timeout_s)
             self.blocked_s += time.perf_counter() - t0
             if not r:
-                return b""
-        chunks = []
-        while True:
+                return 0
+        n = 0
+        while len(buf) - n >= MAX_DATAGRAM:
             try:
-                data, source = self.sock.recvfrom(65536)
+                size, source = self.sock.recvfrom_into(buf[n:])
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:
@@ -380,8 +384,8 @@ class _Udp:
             if source != self._peer_address:
                 self.foreign += 1       # not PX4 (it sends from the port it bound): no say in the session
                 continue
-            chunks.append(data)
-        return b"".join(chunks)
+            n += size
+        return n
 
     def close(self) -> None:
         self.sock.close()
@@ -416,6 +420,8 @@ class Px4Link:
         self._enc = Encoder()
         self._rx_payload = px4_wire.payload_buffer()
         self._rx_controls = np.zeros(16)
+        self._rx = np.zeros(RX_BUFFER, np.uint8)     # what PX4 sent, read into by the transport
+        self._rx_view = memoryview(self._rx)
         self._build_exchange(plant)
         self._warm_up_codec()
         self.stats = LinkStats()
@@ -458,7 +464,8 @@ class Px4Link:
         self.sensors.reset()
         self._enc.seq = 0
         if self.exchange_plant is not None:     # a frame after any HIL_SENSOR sent: falls back, touches nothing
-            outcome = self._exchange_kernel(np.frombuffer(frame, np.uint8), self._exchange_records)
+            self._rx[:len(frame)] = np.frombuffer(frame, np.uint8)
+            outcome = self._exchange_kernel(len(frame), self._exchange_records)
             assert outcome == px4_exchange.FALL_BACK
 
     def _build_exchange(self, plant) -> None:
@@ -480,8 +487,8 @@ class Px4Link:
         self._exchange_sensor_records = self.sensors.records()
         self._exchange_records = px4_exchange.ExchangeRecords(
             self._io,
-            tuple(px4_exchange.Px4Wire(self._rx_payload, self._rx_controls, self._enc.out, self._enc._payload,
-                                       self._projection_origin, self.sensors.inputs)),
+            tuple(px4_exchange.Px4Wire(self._rx, self._rx_payload, self._rx_controls, self._enc.out,
+                                       self._enc._payload, self._projection_origin, self.sensors.inputs)),
             tuple(px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max,
                                          self._throttle, self._servo)),
             tuple(px4_exchange.PlantOperands(*plant.kernel_operands(self._servo))),
@@ -686,20 +693,20 @@ class Px4Link:
             remaining = deadline - now if must_wait else 0.0
             if not self.udp:
                 self.transport.watch_server = now - self._last_rx_wall > SILENT_CLIENT_S
-            data = self.transport.recv(max(remaining, 0.0) if must_wait else 0.0)
-            if data is None:
+            n = self.transport.recv_into(self._rx_view, max(remaining, 0.0) if must_wait else 0.0)
+            if n is None:
                 self._end_session("PX4 closed the connection")
                 return False
-            if data:
+            if n:
                 self._last_rx_wall = time.monotonic()
                 if exchange is not None:
-                    if self._exchange_bytes(data, exchange):
+                    if self._exchange_received(n, exchange):
                         return EXCHANGED
                     exchange = None
-                self._handle_bytes(data)
+                self._handle_bytes(self._rx[:n].tobytes())
                 if not self._connected and not self.udp:
                     return False
-            if not self.udp and self.transport.newcomer and not data:
+            if not self.udp and self.transport.newcomer and not n:
                 self.transport.newcomer = False
                 self.stats.replaced_connections += 1
                 self._end_session(f"silent for {time.monotonic() - self._last_rx_wall:.1f} s, "
@@ -734,9 +741,9 @@ class Px4Link:
                                             self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
         return True
 
-    def _exchange_bytes(self, data: bytes, plant) -> bool:
-        """The compiled exchange of PX4's bytes (px4_exchange); False when they are not the common
-        case (nothing touched). On a refused step the controls are adopted and the plant raises as
+    def _exchange_received(self, n: int, plant) -> bool:
+        """The compiled exchange of the n bytes received (px4_exchange); False when they are not the
+        common case (nothing touched). On a refused step the controls are adopted and the plant raises as
         Plant.step does; on a non-finite reading, as publish_plant does."""
         x = px4_exchange
         sensor_records = self.sensors.records()
@@ -745,7 +752,7 @@ class Px4Link:
             self._exchange_sensor_records = sensor_records
         t0 = time.perf_counter()
         try:
-            outcome = self._exchange_kernel(np.frombuffer(data, np.uint8), self._exchange_records)
+            outcome = self._exchange_kernel(n, self._exchange_records)
         except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
             self.exchange_compiled_s += time.perf_counter() - t0
             self._adopt_exchanged(self._io.tolist())

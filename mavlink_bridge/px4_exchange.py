@@ -15,7 +15,8 @@ one compiled function of this module, which, when they are the common case, does
   3. the plant stepped by its level's kernel (sitl.kernel.PLANT_STEPS) on its own buffer;
   4. the sensors and the frames of the step, px4_wire.frames_from_plant as Px4Link.publish_plant
      calls it.
-Python then sends the frames and updates the counters (Px4Link._exchange_bytes).
+Python only receives into the link's buffer before it, and sends the frames and updates the counters
+after it (Px4Link._exchange_received).
 
 What it reads and writes besides the bytes is one ExchangeRecords, built once per link, whose
 fields are records (numba named tuples, stored as plain tuples of their fields):
@@ -80,6 +81,7 @@ NOT_FINITE = 3         # stepped, but a sensor input or reading is not finite: n
 class Px4Wire(NamedTuple):
     """The link's byte buffers (px4_wire) and the map projection's origin."""
 
+    rx: np.ndarray            # what PX4 sent, read into by the link's transport
     rx_payload: np.ndarray    # 256 bytes, 8-aligned: the payload being decoded
     controls: np.ndarray      # 16 floats: the controls of the frame being decoded
     out: np.ndarray           # the frames to send
@@ -140,10 +142,10 @@ def set_sensor_records(records, sensor_params, sensor_state):
 
 
 @njit(cache=True)
-def _answers_newest(rx, io, wire):
-    """Step 1 of the module docstring: whether rx holds only whole, valid HIL_ACTUATOR_CONTROLS
+def _answers_newest(rx, n, io, wire):
+    """Step 1 of the module docstring: whether rx[:n] holds only whole, valid HIL_ACTUATOR_CONTROLS
     frames that the link would adopt, the last answering the newest HIL_SENSOR."""
-    n, pos = rx.size, 0
+    pos = 0
     sent, answered = io[X_SENT_US], io[X_ANSWERED_US]
     while pos < n:
         end, time_usec, mode, flags = decode_actuator_controls(rx, pos, n, wire.rx_payload, wire.controls)
@@ -155,14 +157,16 @@ def _answers_newest(rx, io, wire):
 
 
 @njit(cache=True, inline="always")     # as an argument the kernel would be an address: uncacheable
-def _exchange(step_kernel, rx, records):
-    """One exchange of the bytes rx (module docstring) with the plant's level kernel step_kernel;
-    returns FALL_BACK, STEPPED, PLANT_REFUSED or NOT_FINITE, the details in records.io."""
+def _exchange(step_kernel, n, records):
+    """One exchange of the n bytes received, records.wire.rx[:n] (module docstring), with the plant's
+    level kernel step_kernel; returns FALL_BACK, STEPPED, PLANT_REFUSED or NOT_FINITE, the details in
+    records.io."""
     io, wire, actuators = records.io, Px4Wire(*records.wire), Actuators(*records.actuators)
     plant = PlantOperands(*records.plant)
-    if not _answers_newest(rx, io, wire):
+    rx = wire.rx
+    if not _answers_newest(rx, n, io, wire):
         return FALL_BACK
-    n, pos, frames, bad, time_usec, mode = rx.size, 0, 0, 0, 0, 0
+    pos, frames, bad, time_usec, mode = 0, 0, 0, 0, 0
     while pos < n:
         pos, time_usec, mode, flags = decode_actuator_controls(rx, pos, n, wire.rx_payload, wire.controls)
         bad += map_actuators(wire.controls, (mode & MODE_ARMED) != 0, actuators.motor_channels,
@@ -188,18 +192,18 @@ def _exchange(step_kernel, rx, records):
 
 
 @njit(cache=True)
-def exchange_first_order(rx, records):
-    return _exchange(step_first_order, rx, records)
+def exchange_first_order(n, records):
+    return _exchange(step_first_order, n, records)
 
 
 @njit(cache=True)
-def exchange_averaged(rx, records):
-    return _exchange(step_averaged, rx, records)
+def exchange_averaged(n, records):
+    return _exchange(step_averaged, n, records)
 
 
 @njit(cache=True)
-def exchange_switching(rx, records):
-    return _exchange(step_switching, rx, records)
+def exchange_switching(n, records):
+    return _exchange(step_switching, n, records)
 
 
 # by fidelity (not mechanical: PX4 cannot command rotor speeds)
