@@ -12,6 +12,7 @@ import os
 import socket
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from mavlink_bridge import px4_exchange  # noqa: E402
 from mavlink_bridge.link import EXCHANGED  # noqa: E402
 from mavlink_bridge.px4 import Px4Link  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
-from sitl.plant import Plant  # noqa: E402
+from sitl.plant import Plant, PlantDiverged  # noqa: E402
 from sitl.sensors import Home, SensorConfig  # noqa: E402
 
 STEPS = 1200                      # 4.8 s: 48 GPS fixes, ~960 state frames
@@ -132,7 +133,16 @@ class _Px4StandIn(threading.Thread):
             self.first_answer.set()
 
 
-def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = False):
+class Flight(NamedTuple):
+    received: bytes                # every byte the stand-in got
+    link: Px4Link
+    plant: Plant
+    top_m: float                   # the highest the plant flew
+    diverged: str | None           # the PlantDiverged that ended the flight
+
+
+def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = False,
+         diverge_at: int | None = None) -> Flight:
     airframe = load_airframe(resolve_airframe_path(name))
     home = Home()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
@@ -146,7 +156,7 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = Fal
     signatures = [len(f.signatures) for f in compiled]
     px4.address = None if udp else link.transport.address
     px4.start()
-    exchanged, top = 0, 0.0
+    exchanged, top, diverged = 0, 0.0, None
     try:
         plant.reset()
         link.publish(plant.truth())
@@ -159,14 +169,20 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = Fal
                 # the connection's) is in the socket: lockstep from the next step on, whatever the
                 # timing of the two threads
                 assert px4.first_answer.wait(30)
-            req = link.exchange(plant) if exchange else link.next_step()
-            top = max(top, -plant.x[2])
-            if req is EXCHANGED:
-                exchanged += 1
-                continue
-            if req.reset:
-                plant.reset()
-            plant.step(req.commands, req.dt_us)
+            if k == diverge_at:
+                plant.x[10] = np.nan                # a corrupt state: the kernel refuses the step
+            try:
+                req = link.exchange(plant) if exchange else link.next_step()
+                top = max(top, -plant.x[2])
+                if req is EXCHANGED:
+                    exchanged += 1
+                    continue
+                if req.reset:
+                    plant.reset()
+                plant.step(req.commands, req.dt_us)
+            except PlantDiverged as e:
+                diverged = str(e)
+                break
             link.publish_plant(plant)
         assert [len(f.signatures) for f in compiled] == signatures   # compiled before the port opened
     finally:
@@ -175,13 +191,13 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = Fal
         px4.join(10)
     assert px4.error is None
     assert exchanged == link.stats.exchanged_steps
-    return bytes(px4.received), link, plant, top
+    return Flight(bytes(px4.received), link, plant, top, diverged)
 
 
 @pytest.mark.parametrize("name, udp", [("quad_x", False), ("tricopter", False), ("quad_x", True)])
 def test_the_exchange_sends_the_bytes_of_the_python_path(name, udp):
-    python_bytes, python_link, python_plant, _ = _fly(name, exchange=False, udp=udp)
-    exchange_bytes, link, plant, top_m = _fly(name, exchange=True, udp=udp)
+    python_bytes, python_link, python_plant, _, _ = _fly(name, exchange=False, udp=udp)
+    exchange_bytes, link, plant, top_m, _ = _fly(name, exchange=True, udp=udp)
     lockstep_from, fall_backs = (1, FALL_BACKS - 1) if udp else (2, FALL_BACKS)
     assert len(exchange_bytes) == len(python_bytes) and exchange_bytes == python_bytes
     assert np.array_equal(plant.x, python_plant.x) and plant.time_us == python_plant.time_us == STEPS * 4000
@@ -208,11 +224,19 @@ def test_the_exchange_sends_the_bytes_of_the_python_path(name, udp):
 
 
 def test_plant_faults_take_the_python_path_from_the_step_they_start():
-    python_bytes, _, python_plant, _ = _fly("quad_x", exchange=False, fault_at=800)
-    exchange_bytes, link, plant, _ = _fly("quad_x", exchange=True, fault_at=800)
+    python_bytes, _, python_plant, _, _ = _fly("quad_x", exchange=False, fault_at=800)
+    exchange_bytes, link, plant, _, _ = _fly("quad_x", exchange=True, fault_at=800)
     assert exchange_bytes == python_bytes and np.array_equal(plant.x, python_plant.x)
     assert 800 - 2 - FALL_BACKS <= link.stats.exchanged_steps <= 800 - 2 - FALL_BACKS + 1
     assert plant.drive_state[0, 0] < python_plant.drive_state[1, 0] / 2        # the failed motor spun down
+
+
+def test_a_step_the_kernel_refuses_raises_what_plant_step_raises_and_sends_nothing():
+    python, exchange = (_fly("quad_x", exchange=e, diverge_at=300) for e in (False, True))
+    assert exchange.diverged == python.diverged and "state became non-finite at t = 1200000 us" in python.diverged
+    assert exchange.received == python.received                # nothing of the refused step was sent
+    assert exchange.link.stats.exchanged_steps > 250 and exchange.plant.time_us == python.plant.time_us == 1200000
+    assert vars(exchange.link.stats) | {"exchanged_steps": 0} == vars(python.link.stats)
 
 
 def test_the_mechanical_level_has_no_exchange():
