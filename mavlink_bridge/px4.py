@@ -55,7 +55,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mavlink_bridge import px4_exchange, px4_wire  # noqa: E402
-from mavlink_bridge.link import EXCHANGED, RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
+from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.kernel import D_RHO  # noqa: E402
 from sitl.sensors import (G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_SIZE, G_VEL,  # noqa: E402
@@ -77,6 +77,7 @@ STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
 SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
 SEND_TIMEOUT_S = 5.0
+EXCHANGED = "exchanged"                      # _receive_for_step: the compiled exchange stepped and answered
 MAX_DATAGRAM = 65536                         # a UDP payload is at most 65507 bytes
 RX_BUFFER = 16 * MAX_DATAGRAM                # what one read of the link's socket takes at the most
 _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
@@ -472,7 +473,7 @@ class Px4Link:
         """The compiled exchange for this plant's level (px4_exchange) and its records, built once;
         none without a plant or for the mechanical level (rotor speeds, which PX4 does not send)."""
         self.exchange_plant = None               # the plant ``exchange`` steps itself (mavlink_bridge.link)
-        self.exchange_compiled_s = 0.0           # wall time inside its compiled calls
+        self.exchange_compiled_s = 0.0           # the thread's CPU time in its compiled calls (sampled)
         self._exchange_kernel = px4_exchange.EXCHANGES.get(plant.fidelity) if plant is not None else None
         if self._exchange_kernel is None:
             return
@@ -481,6 +482,7 @@ class Px4Link:
             raise ValueError(f"{self.airframe.path}: the plant has {plant.n_rotors} rotors and {plant.n_servos} "
                              f"servos, the [px4] channels map {a.motor_channels.size} and {a.servo_channels.size}")
         self.exchange_plant = plant
+        self._exchange_calls = 0
         self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
         self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
         self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
@@ -594,12 +596,13 @@ class Px4Link:
     def next_step(self) -> StepRequest | None:
         return self._step_or_exchange(None)
 
-    def exchange(self, plant):
+    def exchange(self, plant, max_steps: int = 1, until_us: int = 2 ** 62):
         """One lockstep exchange (mavlink_bridge.link): when PX4's bytes are the common case, one
         compiled call (px4_exchange) adopts its controls, steps ``plant`` (the one the link was built
-        with), and writes the frames, which are sent: EXCHANGED. Anything else returns what next_step
-        does, with the bytes handled as next_step handles them. The compiled calls' wall time goes to
-        ``exchange_compiled_s``."""
+        with), and writes the frames, which are sent: 1, the steps made. Anything else returns what
+        next_step does, with the bytes handled as next_step handles them. One step a call whatever
+        max_steps and until_us allow: the daemon paces PX4 between steps. The compiled calls' thread
+        CPU time, read every CPU_SAMPLE_EVERY-th call and scaled, goes to ``exchange_compiled_s``."""
         return self._step_or_exchange(plant if plant is self.exchange_plant else None)
 
     def _step_or_exchange(self, exchange):
@@ -623,7 +626,7 @@ class Px4Link:
             received = self._receive_for_step(exchange if exchange is not None and
                                               self._prepare_exchange(exchange) else None)
             if received is EXCHANGED:
-                return EXCHANGED
+                return 1
             if not received:
                 continue
             reset, self._pending_reset = self._pending_reset, False
@@ -750,14 +753,16 @@ class Px4Link:
         if sensor_records is not self._exchange_sensor_records:      # the suite rebuilt them
             x.set_sensor_records(self._exchange_records, *sensor_records)
             self._exchange_sensor_records = sensor_records
-        t0 = time.perf_counter()
+        self._exchange_calls += 1
+        sampled = self._exchange_calls % x.CPU_SAMPLE_EVERY == 0
+        t0 = time.thread_time() if sampled else 0.0
         try:
             outcome = self._exchange_kernel(n, self._exchange_records)
         except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
-            self.exchange_compiled_s += time.perf_counter() - t0
             self._adopt_exchanged(self._io.tolist())
             plant.refuse_half_step(e, self._throttle, self._servo)     # raises PlantDiverged
-        self.exchange_compiled_s += time.perf_counter() - t0
+        if sampled:
+            self.exchange_compiled_s += (time.thread_time() - t0) * x.CPU_SAMPLE_EVERY
         if outcome == x.FALL_BACK:
             return False
         io = self._io.tolist()

@@ -50,6 +50,7 @@ from sitl.kernel import (D_RHO, STEP_OK, step_averaged, step_first_order, step_s
 from sitl.rigid_body import B_GRAVITY
 
 MODE_ARMED = 128                     # MAV_MODE_FLAG_SAFETY_ARMED
+CPU_SAMPLE_EVERY = 8                 # calls: the link reads the thread's CPU clock (a system call) on these
 
 # io: the exchange's scalars (int64); the first X_INPUTS are set before every call, in this order
 X_SENT_US = 0          # in: time_usec of the newest HIL_SENSOR sent

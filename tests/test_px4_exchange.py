@@ -21,7 +21,6 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from mavlink_bridge import px4_exchange  # noqa: E402
-from mavlink_bridge.link import EXCHANGED  # noqa: E402
 from mavlink_bridge.px4 import Px4Link  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
 from sitl.plant import Plant, PlantDiverged  # noqa: E402
@@ -174,7 +173,7 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = Fal
             try:
                 req = link.exchange(plant) if exchange else link.next_step()
                 top = max(top, -plant.x[2])
-                if req is EXCHANGED:
+                if type(req) is int:                # the steps the link made (one)
                     exchanged += 1
                     continue
                 if req.reset:
