@@ -259,7 +259,7 @@ class ArduPilotJsonLink:
         self._forget_frames()
         self.exchange_plant = plant
         self.exchange_compiled_s = 0.0
-        self._pending: tuple[int, tuple] | None = None     # a datagram the serving run left for next_step
+        self._pending: StepRequest | None = None   # for a frame a serving run stopped at, after its steps
         self._warm_up_codec()
         if plant is not None:
             self._prepare_exchange(plant)
@@ -398,11 +398,9 @@ class ArduPilotJsonLink:
         compiled code, at most max_steps and stopping once the plant's time reaches until_us; or, for
         a frame that is not ordinary, what next_step returns for it."""
         w = ardupilot_wire
-        if self._pending is not None:       # left by the last serving run: the Python path's
-            (n, addr), self._pending = self._pending, None
-            request = self._handle(n, addr)
-            if request is not None:
-                return request
+        if self._pending is not None:       # the frame the last serving run stopped at
+            request, self._pending = self._pending, None
+            return request
         if plant.faults_active:             # they act on the commands in Python: Plant.step's path
             return self.next_step()
         lockstep = self._lockstep
@@ -425,12 +423,11 @@ class ArduPilotJsonLink:
                 self._peer = self._peer_address()
                 self._send()
                 return steps
-            if why == w.NOT_ORDINARY_DATAGRAM:
-                got = int(lockstep[w.LS_LENGTH]), self._peer_address()
+            if why == w.NOT_ORDINARY_DATAGRAM:  # handled (counted, answered if a resend) now, stepped next
+                request = self._handle(int(lockstep[w.LS_LENGTH]), self._peer_address())
                 if steps:
-                    self._pending = got
+                    self._pending = request
                     return steps
-                request = self._handle(*got)
                 if request is not None:
                     return request
                 continue

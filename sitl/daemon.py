@@ -275,8 +275,10 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
             ahead.wait("link")
         kw = {"home": home, "battery_port": args.px4_battery_port,
               "sensor_config": SensorConfig(seed=args.sensor_seed),
-              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {"plant": plant}
-        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, **kw)
+              "lockstep_timeout_s": args.lockstep_timeout} if args.autopilot == "px4" else {}
+        # with the plant, the link compiles (before its port opens) and serves its exchange: the plant
+        # stepped and the reply sent in compiled code (mavlink_bridge.link)
+        link = make_link(args.autopilot, airframe, instance=args.instance, udp=args.udp, log=_log, plant=plant, **kw)
         from sitl.monitoring import attach_monitoring
         try:
             monitoring = attach_monitoring(plant, args, home=home, link=link, log=_log)
@@ -346,7 +348,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         ahead.wait("propulsion")
         plant.warm_up()
         ahead.wait("link")
-    link = Px4Link(airframe, port=port, home=home, log=log)
+    link = Px4Link(airframe, port=port, home=home, log=log, plant=plant)
     monitoring = None
     if monitoring_args is not None:
         from sitl.monitoring import attach_monitoring
