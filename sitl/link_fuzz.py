@@ -99,8 +99,7 @@ class Daemon:
         self.plant = Plant(self.airframe, home_altitude_m=home.alt_m)
         self.plant.warm_up()
         kw = dict(port=0, home=home, lockstep_timeout_s=lockstep_timeout_s) if autopilot == "px4" else dict(port=0)
-        if autopilot == "px4":             # as sitl run builds it: the link's compiled exchange steps the plant
-            kw["plant"] = self.plant       # (ArduPilot's with the plant: its counts are one packet short)
+        kw["plant"] = self.plant           # as sitl run builds it: the link's compiled exchange steps the plant
         self.lines: list[str] = []
         self.link = make_link(autopilot, self.airframe, log=self.lines.append, **kw)
         self.monitoring = Monitoring(self.plant, port=0, link=self.link, log_dir=None, log=self.lines.append)
