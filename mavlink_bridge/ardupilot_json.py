@@ -396,7 +396,9 @@ class ArduPilotJsonLink:
     def exchange(self, plant, max_steps: int, until_us: int) -> int | StepRequest | None:
         """Serve ArduPilot (mavlink_bridge.link): the number of ordinary frames stepped and answered in
         compiled code, at most max_steps and stopping once the plant's time reaches until_us; or, for
-        a frame that is not ordinary, what next_step returns for it."""
+        a frame that is not ordinary, what next_step returns for it. The counters (``stats``) and the
+        plant's time include a serving run's steps once it has returned: its last reply is sent
+        before that."""
         w = ardupilot_wire
         if self._pending is not None:       # the frame the last serving run stopped at
             request, self._pending = self._pending, None

@@ -121,6 +121,7 @@ class Daemon:
             self.errors.append(e)
 
     def close(self):
+        """Stop the loop and its monitoring (again: nothing)."""
         self.link.close()
         self.thread.join(20.0)
         self.monitoring.close()
@@ -297,6 +298,9 @@ def fuzz_ardupilot(daemon: Daemon, packets: int, seed: int = 2) -> FuzzReport:
                 z0 = daemon.truths[-1][1]
     sock.close()
     rep.wall_s = time.monotonic() - t_start
+    # the counts once the loop has stopped: a serving run (ardupilot_wire.serve_<level>) sends its last
+    # reply before it returns and counts its steps, so a count read while it runs can be a step behind
+    daemon.close()
     s = link.stats
     rep.refused = link.refusals()
     rep.expected_refused = expected
