@@ -28,8 +28,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 
+from mavlink_bridge import libc
 from sitl.kernel import STEP_OK, step_averaged, step_first_order, step_switching, substep_count, unpack
 from sitl.rotations import specific_force_frd, unit_quaternion
 
@@ -302,17 +303,8 @@ NO_DATAGRAM = 3                        # recvfrom failed (SO_RCVTIMEO, a signal,
 SEND_FAILED = 4                        # the last step's reply out[:LS_REPLY] was not sent
 STEP_REFUSED = 5                       # the kernel refused the last step (LS_PLANT_STATUS)
 REPLY_REFUSED = 6                      # the last step's reply could not be written (LS_REPLY < 0)
-SOCKADDR_IN_SIZE = 16
-CLOCK_THREAD_CPUTIME_ID = 3            # <time.h>, Linux
 CPU_SAMPLE_EVERY = 8                   # steps: reading a CPU clock is a system call (1.5 us on a VM)
-
-# libc, declared by name: numba caches a call to a named external symbol (it would not cache one
-# through a ctypes pointer), and the dynamic linker gives it the process's own libc
-_recvfrom = types.ExternalFunction("recvfrom", types.intp(types.intc, types.voidptr, types.uintp, types.intc,
-                                                          types.voidptr, types.voidptr))
-_sendto = types.ExternalFunction("sendto", types.intp(types.intc, types.voidptr, types.uintp, types.intc,
-                                                      types.voidptr, types.uint32))
-_clock_gettime = types.ExternalFunction("clock_gettime", types.intc(types.intc, types.voidptr))
+SOCKADDR_IN_SIZE = libc.SOCKADDR_IN_SIZE
 
 
 class ServoDecoding(NamedTuple):
@@ -396,12 +388,6 @@ def _exchange(step, rx, n, time_us, decoding, plant, reply, ex):
 
 
 @njit(cache=True, inline="always")
-def _cpu_ns(timespec):
-    _clock_gettime(CLOCK_THREAD_CPUTIME_ID, timespec.ctypes.data)
-    return timespec[0] * 1000000000 + timespec[1]
-
-
-@njit(cache=True, inline="always")
 def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
     """Serve ArduPilot from the socket until the plant's time (LS_TIME_US) reaches until_us, or after
     max_steps: receive a datagram, _exchange it, send the reply to its sender, again. Returns SERVED or
@@ -413,15 +399,15 @@ def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
     lockstep[LS_STEPS] = 0
     while True:
         peer_len[0] = SOCKADDR_IN_SIZE
-        n = _recvfrom(fd, rx.ctypes.data, rx.size, 0, peer.ctypes.data, peer_len.ctypes.data)
+        n = libc.recvfrom(fd, rx.ctypes.data, rx.size, 0, peer.ctypes.data, peer_len.ctypes.data)
         if n < 0:
             return NO_DATAGRAM
         lockstep[LS_LENGTH] = n
         sampled = lockstep[LS_STEPS_AT_RATE] % CPU_SAMPLE_EVERY == 0
-        t0 = _cpu_ns(clock) if sampled else 0
+        t0 = libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) if sampled else 0
         result = _exchange(step, rx, n, lockstep[LS_TIME_US], decoding, plant, reply, ex)
         if sampled:
-            lockstep[LS_COMPUTE_NS] += (_cpu_ns(clock) - t0) * CPU_SAMPLE_EVERY
+            lockstep[LS_COMPUTE_NS] += (libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) - t0) * CPU_SAMPLE_EVERY
         if result == NOT_ORDINARY:
             return NOT_ORDINARY_DATAGRAM
         lockstep[LS_STEPS] += 1
@@ -431,7 +417,7 @@ def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
         lockstep[LS_REPLY] = result
         if result < 0:
             return REPLY_REFUSED
-        if _sendto(fd, out.ctypes.data, result, 0, peer.ctypes.data, peer_len[0]) < 0:
+        if libc.sendto(fd, out.ctypes.data, result, 0, peer.ctypes.data, peer_len[0]) < 0:
             return SEND_FAILED
         if lockstep[LS_STEPS] >= max_steps or lockstep[LS_TIME_US] >= until_us:
             return SERVED

@@ -46,6 +46,7 @@ import math
 import os
 import select
 import socket
+import struct
 import time
 from dataclasses import dataclass, field, replace
 
@@ -57,7 +58,7 @@ import numpy as np  # noqa: E402
 from mavlink_bridge import px4_exchange, px4_wire  # noqa: E402
 from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
-from sitl.kernel import D_RHO  # noqa: E402
+from sitl.kernel import D_RHO, STEP_OK  # noqa: E402
 from sitl.sensors import (G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_SIZE, G_VEL,  # noqa: E402
                           HAS_ACCEL, HAS_BARO, HAS_FIX, HAS_GYRO, HAS_MAG, GpsFix, Home, MapProjection, SensorConfig,
                           SensorRanges, SensorSample, SensorSuite)
@@ -77,7 +78,6 @@ STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
 SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
 SEND_TIMEOUT_S = 5.0
-EXCHANGED = "exchanged"                      # _receive_for_step: the compiled exchange stepped and answered
 MAX_DATAGRAM = 65536                         # a UDP payload is at most 65507 bytes
 RX_BUFFER = 16 * MAX_DATAGRAM                # what one read of the link's socket takes at the most
 _CHECKED = ("position_ned_m", "velocity_ned_m_s", "quaternion_wxyz", "angular_velocity_frd_rad_s",
@@ -252,7 +252,7 @@ class LinkStats:
     non_finite_controls: int = 0
     heartbeats: int = 0
     replaced_connections: int = 0    # silent clients dropped for a new connection
-    exchanged_steps: int = 0         # steps stepped and answered by one compiled call (Px4Link.exchange)
+    exchanged_steps: int = 0         # steps stepped and answered in compiled code (Px4Link.exchange)
     messages_by_type: dict = field(default_factory=dict)
     refused: dict = field(default_factory=dict)     # reason -> messages refused (module docstring)
 
@@ -464,25 +464,29 @@ class Px4Link:
                                    *self.sensors.records())
         self.sensors.reset()
         self._enc.seq = 0
-        if self.exchange_plant is not None:     # a frame after any HIL_SENSOR sent: falls back, touches nothing
-            self._rx[:len(frame)] = np.frombuffer(frame, np.uint8)
-            outcome = self._exchange_kernel(len(frame), self._exchange_records)
-            assert outcome == px4_exchange.FALL_BACK
+        if self.exchange_plant is not None:
+            # a serving run on a socket pair: a frame after any HIL_SENSOR sent falls back, touching nothing
+            ours, theirs = socket.socketpair()
+            with ours, theirs:
+                theirs.send(frame)
+                why = self._serve_kernel(1, 0, self._exchange_records, self._socket_record(ours.fileno(), False))
+            assert why == px4_exchange.RECEIVED_FOR_PYTHON and self._io[px4_exchange.X_RECEIVED] == len(frame)
 
     def _build_exchange(self, plant) -> None:
         """The compiled exchange for this plant's level (px4_exchange) and its records, built once;
         none without a plant or for the mechanical level (rotor speeds, which PX4 does not send)."""
         self.exchange_plant = None               # the plant ``exchange`` steps itself (mavlink_bridge.link)
-        self.exchange_compiled_s = 0.0           # the thread's CPU time in its compiled calls (sampled)
-        self._exchange_kernel = px4_exchange.EXCHANGES.get(plant.fidelity) if plant is not None else None
-        if self._exchange_kernel is None:
+        self.exchange_compiled_s = 0.0           # the thread's CPU time from PX4's bytes to the frames (sampled)
+        self._serve_kernel = px4_exchange.SERVES.get(plant.fidelity) if plant is not None else None
+        self._held = None                        # what a serving run left for the Python path (_serve_run)
+        if self._serve_kernel is None:
             return
         a = self.actuators
         if (plant.n_rotors, plant.n_servos) != (a.motor_channels.size, a.servo_channels.size):
             raise ValueError(f"{self.airframe.path}: the plant has {plant.n_rotors} rotors and {plant.n_servos} "
                              f"servos, the [px4] channels map {a.motor_channels.size} and {a.servo_channels.size}")
         self.exchange_plant = plant
-        self._exchange_calls = 0
+        self._socket, self._socket_fd = None, -1
         self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
         self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
         self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
@@ -597,23 +601,27 @@ class Px4Link:
         return self._step_or_exchange(None)
 
     def exchange(self, plant, max_steps: int = 1, until_us: int = 2 ** 62):
-        """One lockstep exchange (mavlink_bridge.link): when PX4's bytes are the common case, one
-        compiled call (px4_exchange) adopts its controls, steps ``plant`` (the one the link was built
-        with), and writes the frames, which are sent: 1, the steps made. Anything else returns what
-        next_step does, with the bytes handled as next_step handles them. One step a call whatever
-        max_steps and until_us allow: the daemon paces PX4 between steps. The compiled calls' thread
-        CPU time, read every CPU_SAMPLE_EVERY-th call and scaled, goes to ``exchange_compiled_s``."""
-        return self._step_or_exchange(plant if plant is self.exchange_plant else None)
+        """Lockstep exchanges (mavlink_bridge.link): in lockstep, a compiled serving run
+        (px4_exchange.serve_<level>) waits for PX4's bytes, adopts its controls, steps ``plant`` (the
+        one the link was built with), writes and sends the frames, and goes on for up to max_steps
+        until the plant's time reaches until_us: the steps made. Anything it does not take (the
+        first step, other messages, a split frame, a time-out, plant faults, PX4 gone) returns what
+        next_step does, handled as next_step handles it. The daemon allows one step a call when it
+        paces PX4 (sitl.daemon.run_loop). The thread's CPU time in the compiled step, read every
+        CPU_SAMPLE_EVERY-th step and scaled, goes to ``exchange_compiled_s``."""
+        if plant is not self.exchange_plant:
+            return self._step_or_exchange(None, 1, until_us)
+        return self._step_or_exchange(plant, 1 if self.battery is not None else max_steps, until_us)
 
-    def _step_or_exchange(self, exchange):
+    def _step_or_exchange(self, plant, max_steps: int = 1, until_us: int = 2 ** 62):
         try:
-            return self._next_step(exchange)
+            return self._next_step(plant, max_steps, until_us)
         except (OSError, ValueError):
             if self._closed:          # closed from another thread while waiting (shutdown)
                 return None
             raise
 
-    def _next_step(self, exchange=None):
+    def _next_step(self, plant=None, max_steps: int = 1, until_us: int = 2 ** 62):
         while not self._closed:
             if not self._connected:
                 if not self.transport.accept(0.2):
@@ -623,10 +631,12 @@ class Px4Link:
                 self.stats.sessions += 1
                 self.log(f"PX4 connected on {self.endpoint.split(' ')[0]}; plant reset on the ground")
                 return StepRequest(self.actuators.idle(), self.step_us, reset=True)
-            received = self._receive_for_step(exchange if exchange is not None and
-                                              self._prepare_exchange(exchange) else None)
-            if received is EXCHANGED:
-                return 1
+            if plant is not None and self._held is None and self._prepare_exchange(plant):
+                steps = self._serve_run(plant, max_steps, until_us)
+                if steps:
+                    return steps
+            held, self._held = self._held or (0, 0.0), None
+            received = self._receive_for_step(*held)
             if not received:
                 continue
             reset, self._pending_reset = self._pending_reset, False
@@ -661,6 +671,7 @@ class Px4Link:
             self._sent_time_us = 0
         self._origin_us = None
         self._lockstep = False
+        self._held = None
         self._controls = self.actuators.idle()
         self._controls_time_us = -1
         self._answered_time_us = -1
@@ -684,28 +695,26 @@ class Px4Link:
             self._connected = False
 
     # -- receiving -----------------------------------------------------------------------------
-    def _receive_for_step(self, exchange=None):
+    def _receive_for_step(self, received: int = 0, waited_s: float = 0.0) -> bool:
         """Read what PX4 sent; in lockstep wait (bounded) for the answer to our last HIL_SENSOR.
-        False when the session ended. With ``exchange`` (the plant; _prepare_exchange filled the
-        call's scalars), bytes that are the common case go to the compiled exchange instead:
-        EXCHANGED; once bytes have not been, the rest of the step is read as without it."""
+        False when the session ended. A serving run may have read the first bytes, self._rx[:received],
+        or waited waited_s of the time-out already (_serve_run)."""
         must_wait = self._lockstep and self._sent_time_us > 0
-        deadline = time.monotonic() + self.lockstep_timeout_s if must_wait else 0.0
+        deadline = time.monotonic() + self.lockstep_timeout_s - waited_s if must_wait else 0.0
         while True:
             now = time.monotonic()
             remaining = deadline - now if must_wait else 0.0
             if not self.udp:
                 self.transport.watch_server = now - self._last_rx_wall > SILENT_CLIENT_S
-            n = self.transport.recv_into(self._rx_view, max(remaining, 0.0) if must_wait else 0.0)
+            if received:
+                n, received = received, 0
+            else:
+                n = self.transport.recv_into(self._rx_view, max(remaining, 0.0) if must_wait else 0.0)
             if n is None:
                 self._end_session("PX4 closed the connection")
                 return False
             if n:
                 self._last_rx_wall = time.monotonic()
-                if exchange is not None:
-                    if self._exchange_received(n, exchange):
-                        return EXCHANGED
-                    exchange = None
                 self._handle_bytes(self._rx[:n].tobytes())
                 if not self._connected and not self.udp:
                     return False
@@ -730,9 +739,9 @@ class Px4Link:
         return True
 
     def _prepare_exchange(self, plant) -> bool:
-        """Whether this step may be exchanged by compiled code (lockstep engaged, no reset pending,
-        no partial frame in pymavlink, no plant fault acting on the commands, PX4 time increasing),
-        and then the exchange's scalars into self._io."""
+        """Whether a serving run may take this step (lockstep engaged, no reset pending, no partial
+        frame in pymavlink, no plant fault acting on the commands, PX4 time increasing), and then its
+        scalars into self._io."""
         if not (self._lockstep and self._sent_time_us > 0 and self._origin_us is not None) or self._pending_reset \
                 or self._parser.buf_len() or plant.faults_active:
             return False
@@ -740,55 +749,96 @@ class Px4Link:
         t = plant_us - self._origin_us
         if t <= self._sent_time_us:
             return False                       # the Python path raises (_px4_time)
-        self._io[:px4_exchange.X_INPUTS] = (self._sent_time_us, self._answered_time_us, plant_us, t,
-                                            self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq)
+        x = px4_exchange
+        self._io[:x.X_INPUTS] = (self._sent_time_us, self._answered_time_us, plant_us, t,
+                                 self.utc_start_us - self._origin_us, self._state_due(t), self._enc.seq,
+                                 self._next_state_us)
+        self._io[x.X_STATE_INTERVAL_US] = self._state_interval_us
+        fd = self.transport.conn.fileno()
+        if fd != self._socket_fd:
+            self._socket, self._socket_fd = self._socket_record(fd, self.udp), fd
         return True
 
-    def _exchange_received(self, n: int, plant) -> bool:
-        """The compiled exchange of the n bytes received (px4_exchange); False when they are not the
-        common case (nothing touched). On a refused step the controls are adopted and the plant raises as
-        Plant.step does; on a non-finite reading, as publish_plant does."""
+    def _socket_record(self, fd: int, udp: bool) -> tuple:
+        """px4_exchange.Px4Socket of a descriptor (UDP: with PX4's address as a struct sockaddr_in)."""
+        if udp:
+            host, port = self.transport._peer_address
+            address = struct.pack("<H", socket.AF_INET) + struct.pack("!H", port) + socket.inet_aton(host)
+        else:
+            address = b""
+        px4_address = np.zeros(px4_exchange.libc.SOCKADDR_IN_SIZE, np.uint8)
+        px4_address[:len(address)] = np.frombuffer(address, np.uint8)
+        wait_ms = max(1, min(px4_exchange.POLL_MS, math.ceil(self.lockstep_timeout_s * 1e3)))
+        return tuple(px4_exchange.Px4Socket(fd, udp, wait_ms, np.zeros(2, np.int32), px4_address,
+                                            np.zeros(px4_exchange.libc.SOCKADDR_IN_SIZE, np.uint8),
+                                            np.zeros(1, np.uint32), np.zeros(2, np.int64)))
+
+    def _serve_run(self, plant, max_steps: int, until_us: int) -> int:
+        """One compiled serving run (px4_exchange.serve_<level>), then its steps and frames counted as
+        the Python path counts them: the steps made. What stopped it early is taken care of (the rest
+        of a frame sent, the sensor suite served) or held for the Python path: bytes it read, or the
+        time it waited. On a refused step the controls are adopted and the plant raises as Plant.step
+        does; on a non-finite reading, as publish_plant does."""
         x = px4_exchange
         sensor_records = self.sensors.records()
         if sensor_records is not self._exchange_sensor_records:      # the suite rebuilt them
             x.set_sensor_records(self._exchange_records, *sensor_records)
             self._exchange_sensor_records = sensor_records
-        self._exchange_calls += 1
-        sampled = self._exchange_calls % x.CPU_SAMPLE_EVERY == 0
-        t0 = time.thread_time() if sampled else 0.0
         try:
-            outcome = self._exchange_kernel(n, self._exchange_records)
+            why = self._serve_kernel(max_steps, until_us, self._exchange_records, self._socket)
         except ValueError as e:                # the propulsion refused a sub-step: the state is half advanced
-            self._adopt_exchanged(self._io.tolist())
+            io = self._io
+            io[x.X_RUN_FRAMES] += io[x.X_FRAMES]
+            io[x.X_RUN_NON_FINITE] += io[x.X_NON_FINITE]
+            io[x.X_CONTROLS_US] = io[x.X_SENT_US]
+            self._settle(io.tolist(), plant)
             plant.refuse_half_step(e, self._throttle, self._servo)     # raises PlantDiverged
-        if sampled:
-            self.exchange_compiled_s += (time.thread_time() - t0) * x.CPU_SAMPLE_EVERY
-        if outcome == x.FALL_BACK:
-            return False
         io = self._io.tolist()
-        self._adopt_exchanged(io)
-        plant.finish_step(io[x.X_STATUS], self.step_us, self._throttle, self._servo)
-        if outcome == x.NOT_FINITE:
+        self._settle(io, plant)
+        if why == x.SEND_INCOMPLETE:
+            if not self.transport.send(self._enc.out[io[x.X_SENT_BYTES]:io[x.X_END]]):
+                self._end_session("PX4 closed the connection")
+        elif why == x.RECEIVED_FOR_PYTHON:
+            self._held = (io[x.X_RECEIVED], 0.0)
+        elif why in (x.NOTHING_RECEIVED, x.FOREIGN_DATAGRAM):
+            if why == x.FOREIGN_DATAGRAM:
+                self.transport.foreign += 1
+            self._held = (0, io[x.X_WAITED_NS] * 1e-9)
+        elif why == x.PLANT_REFUSED:
+            plant.finish_step(io[x.X_STATUS], self.step_us, self._throttle, self._servo)    # raises
+        elif why == x.NOT_FINITE:
+            plant.finish_step(io[x.X_STATUS], self.step_us, self._throttle, self._servo)
             raise ValueError(_not_finite(plant.truth()))
-        self._publish_battery(plant)
-        self._send_frames(io[x.X_PX4_US], io[x.X_SENSOR_RESULT], io[x.X_END], bool(io[x.X_STATE_DUE]))
-        self.stats.exchanged_steps += 1
-        return True
+        return io[x.X_RUN_STEPS]
 
-    def _adopt_exchanged(self, io: list) -> None:
-        """What _handle_actuators does for the frames the compiled exchange adopted."""
+    def _settle(self, io: list, plant) -> None:
+        """What _handle_actuators, Plant.finish_step and _send_frames do, for a serving run's steps."""
         x, stats = px4_exchange, self.stats
-        frames = io[x.X_FRAMES]
-        stats.actuator_messages += frames
-        stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) \
-            + frames
-        if io[x.X_NON_FINITE]:
-            self.actuators.non_finite += io[x.X_NON_FINITE]
-            stats.non_finite_controls += io[x.X_NON_FINITE]
-        self._controls = self._exchanged_commands
-        self._armed = bool(io[x.X_MODE] & MODE_ARMED)
-        self._answered_time_us = io[x.X_ANSWERED_US]
-        self._controls_time_us = self._sent_time_us
+        frames, steps = io[x.X_RUN_FRAMES], io[x.X_RUN_STEPS]
+        self.transport.blocked_s += io[x.X_BLOCKED_NS] * 1e-9
+        self.exchange_compiled_s += io[x.X_COMPUTE_NS] * 1e-9
+        if frames:
+            stats.actuator_messages += frames
+            stats.messages_by_type["HIL_ACTUATOR_CONTROLS"] = \
+                stats.messages_by_type.get("HIL_ACTUATOR_CONTROLS", 0) + frames
+            if io[x.X_RUN_NON_FINITE]:
+                self.actuators.non_finite += io[x.X_RUN_NON_FINITE]
+                stats.non_finite_controls += io[x.X_RUN_NON_FINITE]
+            self._controls = self._exchanged_commands
+            self._armed = bool(io[x.X_MODE] & MODE_ARMED)
+            self._answered_time_us = io[x.X_ANSWERED_US]
+            self._controls_time_us = io[x.X_CONTROLS_US]
+            self._last_rx_wall = time.monotonic()
+        if not steps:
+            return
+        plant.finish_step(STEP_OK, steps * self.step_us, self._throttle, self._servo)
+        stats.sensor_messages += steps
+        stats.gps_messages += io[x.X_RUN_GPS]
+        stats.state_messages += io[x.X_RUN_STATES]
+        stats.exchanged_steps += steps
+        self._sent_time_us, self._next_state_us, self._enc.seq = io[x.X_SENT_US], io[x.X_NEXT_STATE_US], io[x.X_SEQ]
+        self.sensors.service(io[x.X_SENSOR_RESULT])
+        self._publish_battery(plant)           # a link with a battery reporter serves one step a run
 
     def _fast_actuators(self, data: bytes) -> int:
         """Decode the whole, valid, unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames at the start of

@@ -140,6 +140,7 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     paces_itself = bool(link.paces_itself)
     publish_plant = getattr(link, "publish_plant", None)
     exchange = link.exchange if getattr(link, "exchange_plant", None) is plant else None
+    many = paces_itself or pacer.speed is None          # else the pacer runs between steps
     compiled_s = getattr(link, "exchange_compiled_s", 0.0)
     gated = on_step is not None and hasattr(on_step, "next_due_us")
     sim_us = 0
@@ -147,7 +148,7 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
         if exchange is None:
             req = link.next_step()
         else:                           # as many steps as can go before on_step or max_steps
-            req = exchange(plant, 1 if not paces_itself else max_steps - stats.steps if max_steps else NO_LIMIT,
+            req = exchange(plant, 1 if not many else max_steps - stats.steps if max_steps else NO_LIMIT,
                            on_step.next_due_us if gated else sim_us + 1 if on_step is not None else NO_LIMIT)
         if req is None:
             break

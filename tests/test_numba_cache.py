@@ -36,9 +36,9 @@ def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
              "fs = [px4_wire.encode_hil_sensor, px4_wire.encode_hil_state_quaternion,"
              "      px4_wire.decode_actuator_controls, px4_wire.map_actuators, px4_wire.encode_hil_gps,"
              "      px4_wire.frames_from_plant, sensors.sensor_step, sensors.readings_finite,"
-             "      px4_exchange.exchange_switching, px4_exchange.set_sensor_records, px4_exchange._new_records];"
+             "      px4_exchange.serve_switching, px4_exchange.set_sensor_records, px4_exchange._new_records];"
              "print([f.__name__ for f in fs if not f.signatures],"
-             "      sorted(k for k, f in px4_exchange.EXCHANGES.items() if f.signatures)); link.close()")
+             "      sorted(k for k, f in px4_exchange.SERVES.items() if f.signatures)); link.close()")
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[] ['switching']"

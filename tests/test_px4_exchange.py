@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from mavlink_bridge import px4_exchange  # noqa: E402
 from mavlink_bridge.px4 import Px4Link  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
+from sitl.daemon import Pacer, run_loop  # noqa: E402
 from sitl.plant import Plant, PlantDiverged  # noqa: E402
 from sitl.sensors import Home, SensorConfig  # noqa: E402
 
@@ -151,7 +152,7 @@ def _fly(name: str, exchange: bool, fault_at: int | None = None, udp: bool = Fal
                    utc_start_us=1_765_000_000_000_000, lockstep_timeout_s=5.0,
                    sensor_config=SensorConfig(magnetic_year=2026.9, seed=3), plant=plant if exchange else None,
                    log=lambda s: None)
-    compiled = list(px4_exchange.EXCHANGES.values())
+    compiled = list(px4_exchange.SERVES.values())
     signatures = [len(f.signatures) for f in compiled]
     px4.address = None if udp else link.transport.address
     px4.start()
@@ -246,3 +247,56 @@ def test_the_mechanical_level_has_no_exchange():
         assert link.exchange_plant is None
     finally:
         link.close()
+
+
+def _fly_loop(name: str, exchange: bool) -> tuple[bytes, Px4Link, Plant, list[int]]:
+    """The daemon loop unpaced (sitl run --fast) with a gated on_step every 100 steps, as
+    sitl.monitoring.Monitoring is: with the plant, one exchange call serves up to 100 steps.
+    Returns the stand-in's bytes, the link, the plant, and the steps each exchange call made."""
+    airframe = load_airframe(resolve_airframe_path(name))
+    home = Home()
+    plant = Plant(airframe, home_altitude_m=home.alt_m)
+    plant.warm_up()
+    px4 = _Px4StandIn(False)
+    link = Px4Link(airframe, port=0, home=home, utc_start_us=1_765_000_000_000_000, lockstep_timeout_s=5.0,
+                   sensor_config=SensorConfig(magnetic_year=2026.9, seed=3), plant=plant if exchange else None,
+                   log=lambda s: None)
+    calls: list[int] = []
+    serve = link.exchange
+
+    def counted(*args):
+        r = serve(*args)
+        calls.append(r if type(r) is int else 0)
+        return r
+
+    link.exchange = counted
+
+    def on_step(truth):
+        if on_step.next_due_us == link.step_us:      # lockstep from the next step on (see _fly)
+            assert px4.first_answer.wait(30)
+        on_step.next_due_us += 100 * link.step_us
+
+    on_step.next_due_us = link.step_us
+    px4.address = link.transport.address
+    px4.start()
+    try:
+        run_loop(plant, link, Pacer(None), max_steps=STEPS, on_step=on_step)
+    finally:
+        link.close()
+        px4.stop.set()
+        px4.join(10)
+    assert px4.error is None
+    return bytes(px4.received), link, plant, calls
+
+
+def test_an_unpaced_loop_serves_many_steps_a_call_with_the_bytes_of_the_python_path():
+    python_bytes, python_link, python_plant, _ = _fly_loop("tricopter", exchange=False)
+    exchange_bytes, link, plant, calls = _fly_loop("tricopter", exchange=True)
+    assert exchange_bytes == python_bytes
+    assert np.array_equal(plant.x, python_plant.x) and plant.time_us == python_plant.time_us == STEPS * 4000
+    stats = {k: v for k, v in vars(link.stats).items() if k != "exchanged_steps"}
+    assert stats == {k: v for k, v in vars(python_link.stats).items() if k != "exchanged_steps"}
+    assert link.refusals() == {"future_time": 1, "stale_time": 1}
+    assert sum(calls) == link.stats.exchanged_steps >= STEPS - 2 - FALL_BACKS - 12
+    assert max(calls) == 100                # up to the next monitoring call, no further
+    assert len(calls) < STEPS // 10         # not one call a step
