@@ -404,10 +404,10 @@ def _serve(step, max_steps, until_us, decoding, plant, reply, ex, sock):
             return NO_DATAGRAM
         lockstep[LS_LENGTH] = n
         sampled = lockstep[LS_STEPS_AT_RATE] % CPU_SAMPLE_EVERY == 0
-        t0 = libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) if sampled else 0
+        t0 = libc.thread_cpu_mark(clock) if sampled else 0
         result = _exchange(step, rx, n, lockstep[LS_TIME_US], decoding, plant, reply, ex)
         if sampled:
-            lockstep[LS_COMPUTE_NS] += (libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) - t0) * CPU_SAMPLE_EVERY
+            lockstep[LS_COMPUTE_NS] += (libc.thread_cpu_ns(clock) - t0) * CPU_SAMPLE_EVERY
         if result == NOT_ORDINARY:
             return NOT_ORDINARY_DATAGRAM
         lockstep[LS_STEPS] += 1

@@ -42,3 +42,19 @@ def wait_readable(pollfd, fd, timeout_ms):
     if poll(pollfd.ctypes.data, 1, timeout_ms) <= 0:
         return False                   # timed out, or a signal (EINTR), or an error
     return (pollfd[1] >> 16) != 0      # POLLIN, POLLHUP, POLLERR: recv will tell
+
+
+@njit(cache=True, inline="always")
+def thread_cpu_mark(timespec):
+    """The start of a sampled interval on the thread's CPU clock: ``thread_cpu_ns(timespec) - mark``
+    is then the CPU time between. A read is a system call whose cost (1.5 us on a VM) the interval
+    would hold once (the end of one read, the start of the next), so the mark is moved on by what
+    two reads back to back measure."""
+    first = clock_ns(CLOCK_THREAD_CPUTIME_ID, timespec)
+    second = clock_ns(CLOCK_THREAD_CPUTIME_ID, timespec)
+    return second + (second - first)
+
+
+@njit(cache=True, inline="always")
+def thread_cpu_ns(timespec):
+    return clock_ns(CLOCK_THREAD_CPUTIME_ID, timespec)

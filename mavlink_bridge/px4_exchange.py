@@ -289,10 +289,10 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
         if n < 0:
             return FOREIGN_DATAGRAM
         sampled = io[X_PX4_US] // io[X_DT_US] % CPU_SAMPLE_EVERY == 0
-        t0 = libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) if sampled else 0
+        t0 = libc.thread_cpu_mark(clock) if sampled else 0
         outcome = _exchange(step_kernel, n, records)
         if sampled:
-            io[X_COMPUTE_NS] += (libc.clock_ns(libc.CLOCK_THREAD_CPUTIME_ID, clock) - t0) * CPU_SAMPLE_EVERY
+            io[X_COMPUTE_NS] += (libc.thread_cpu_ns(clock) - t0) * CPU_SAMPLE_EVERY
         if outcome == FALL_BACK:
             io[X_RECEIVED] = n
             return RECEIVED_FOR_PYTHON
