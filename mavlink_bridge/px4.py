@@ -392,6 +392,27 @@ class _Udp:
         self.sock.close()
 
 
+def compile_codec(airframe: Airframe, rx_payload=None, rx_controls=None, enc: Encoder | None = None,
+                  origin=None) -> bytes:
+    """Compile (or load from numba's cache) the frame decoder and encoders of the link (px4_wire) for
+    the link's very argument types, on its buffers or on new ones: what a cold first run can compile
+    in its main process while the second core compiles the sensors (sitl.compile_ahead). Returns a
+    HIL_ACTUATOR_CONTROLS frame."""
+    rx_payload = px4_wire.payload_buffer() if rx_payload is None else rx_payload
+    rx_controls = np.zeros(16) if rx_controls is None else rx_controls
+    enc = Encoder() if enc is None else enc
+    origin = np.zeros(3) if origin is None else origin
+    frame = mavlink.MAVLink_hil_actuator_controls_message(1, [0.0] * 16, 0, 1).pack(mavlink.MAVLink(None))
+    px4_wire.decode_actuator_controls(np.frombuffer(frame, np.uint8), 0, len(frame), rx_payload, rx_controls)
+    ActuatorMap(airframe).decode(rx_controls, MODE_ARMED)
+    enc.hil_sensor_into(0, 1, SensorSample(1, np.zeros(12), HAS_ACCEL | HAS_GYRO | HAS_MAG | HAS_BARO))
+    v = np.zeros(3)
+    px4_wire.encode_hil_state_quaternion(enc.out, 0, enc._payload, 0, 1, 1, 1, v, v, np.array([1.0, 0.0, 0.0, 0.0]),
+                                         v, v, v, 1.2, origin)
+    enc.hil_gps_into(0, 1, np.zeros(G_SIZE))
+    return frame
+
+
 class Px4Link:
     """The PX4 side of the daemon loop (see the module docstring for the protocol)."""
 
@@ -448,15 +469,8 @@ class Px4Link:
     def _warm_up_codec(self) -> None:
         """Compile (or load from numba's cache) the per-step codec before PX4 can connect: a PX4 that
         hears nothing for a second prints "poll timeout" (the plant's kernel: Plant.warm_up)."""
-        frame = mavlink.MAVLink_hil_actuator_controls_message(1, [0.0] * 16, 0, 1).pack(mavlink.MAVLink(None))
-        px4_wire.decode_actuator_controls(np.frombuffer(frame, np.uint8), 0, len(frame), self._rx_payload,
-                                          self._rx_controls)
-        self.actuators.decode(self._rx_controls, MODE_ARMED)
-        self._enc.hil_sensor_into(0, 1, SensorSample(1, np.zeros(12), HAS_ACCEL | HAS_GYRO | HAS_MAG | HAS_BARO))
+        frame = compile_codec(self.airframe, self._rx_payload, self._rx_controls, self._enc, self._projection_origin)
         v = np.zeros(3)
-        px4_wire.encode_hil_state_quaternion(self._enc.out, 0, self._enc._payload, 0, 1, 1, 1, v, v,
-                                             np.array([1.0, 0.0, 0.0, 0.0]), v, v, v, 1.2, self._projection_origin)
-        self._enc.hil_gps_into(0, 1, np.zeros(G_SIZE))
         x = np.zeros(13 + 2 * len(self.airframe.servos))     # the plant's state: its array types
         x[6] = 1.0
         px4_wire.frames_from_plant(self._enc.out, self._enc._payload, 0, 1, 1, 4000, 4000, 0, True, x, v.copy(), 9.8,

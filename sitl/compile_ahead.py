@@ -8,6 +8,10 @@ order, the electrical propulsion of that level (propulsion._averaged or _switchi
 the step; stage "propulsion") and then the link (stage "link"), while this process compiles the
 mechanics (the ground equilibrium's derivatives, then the step). ``wait(stage)`` holds this
 process back until the helper has cached that stage, which it then loads instead of compiling.
+A PX4 run's main process also compiles the link's frame codec first, before its step kernel (it
+would wait for the propulsion otherwise): when the helper's link stage gets to the codec, after the
+sensors, it loads it from the cache. On 2 cores that took the cold first ``sitl demo`` from 35.7 s to
+its first flight line down to about 30 s (docs/performance.md).
 
 It starts only when a core is idle. The helper says what it compiles as this process does
 (compile_notice.py, lines marked "second core"), and ends with its parent: its stdin is a pipe from it, and ``close`` stops it. A warm cache
@@ -44,6 +48,12 @@ class CompileAhead:
     def __init__(self, proc: subprocess.Popen | None = None):
         self.proc = proc
         self.ready: set[str] = set()
+
+    @property
+    def active(self) -> bool:
+        """Whether a helper runs (a cold cache): this process may then compile what the helper leaves
+        to it, the PX4 link's frame codec (mavlink_bridge.px4.compile_codec), while it waits."""
+        return self.proc is not None
 
     def wait(self, stage: str) -> None:
         """Return once the helper has cached stage (or has ended, or was silent for WAIT_LIMIT_S)."""

@@ -271,6 +271,9 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
         home = Home.from_env()
         with compile_ahead.start(airframe.path, args.fidelity or airframe.fidelity, args.autopilot) as ahead:
             plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
+            if ahead.active and args.autopilot == "px4":
+                from mavlink_bridge.px4 import compile_codec
+                compile_codec(airframe)          # while the second core compiles the propulsion
             ahead.wait("propulsion")
             plant.warm_up()
             ahead.wait("link")
@@ -336,7 +339,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     import numpy as np
 
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
-    from mavlink_bridge.px4 import Px4Link
+    from mavlink_bridge.px4 import Px4Link, compile_codec
     from sitl.plant import Plant
     from sitl.sensors import Home
 
@@ -346,6 +349,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         monitoring_args = _demo_monitoring_port(monitoring_args, log)
     with compile_ahead.start(airframe.path, airframe.fidelity, "px4") as ahead:   # a cold cache: the second core
         plant = Plant(airframe, home_altitude_m=home.alt_m)
+        if ahead.active:
+            compile_codec(airframe)              # while the second core compiles the propulsion
         ahead.wait("propulsion")
         plant.warm_up()
         ahead.wait("link")
