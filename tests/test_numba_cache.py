@@ -44,6 +44,23 @@ def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
     assert out.stdout.strip() == "[] ['switching']"
 
 
+def test_the_codec_a_cold_main_process_compiles_is_the_one_the_link_uses():
+    """A cold PX4 run's main process compiles the frame codec while the second core compiles the
+    sensors (px4.compile_codec, sitl.compile_ahead): for the link's very argument types, so that
+    the link then adds no signature of its own to any of them."""
+    probe = ("from mavlink_bridge import px4_wire; from mavlink_bridge.px4 import Px4Link, compile_codec;"
+             "from sitl.airframe import load_airframe, resolve_airframe_path;"
+             "airframe = load_airframe(resolve_airframe_path('tricopter'));"
+             "fs = [px4_wire.decode_actuator_controls, px4_wire.map_actuators, px4_wire.encode_hil_sensor,"
+             "      px4_wire.encode_hil_state_quaternion, px4_wire.encode_hil_gps];"
+             "compile_codec(airframe); before = [len(f.signatures) for f in fs];"
+             "Px4Link(airframe, port=0, log=lambda s: None).close();"
+             "print(before, [len(f.signatures) for f in fs])")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[1, 1, 1, 1, 1] [1, 1, 1, 1, 1]"
+
+
 def test_ardupilot_link_has_its_per_step_code_compiled_before_it_listens():
     """ArduCopter waits 100 ms for each reply: the decoder and both reply writers are compiled (or
     loaded from the cache) for the very argument types of a run by the time the port is open, so
