@@ -13,6 +13,13 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _probe(code: str) -> str:
+    """What a fresh interpreter running code prints (it must succeed)."""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
 @pytest.mark.parametrize("first_import", ["mavlink_bridge.px4_wire", "mavlink_bridge.px4", "sitl.kernel"])
 def test_numba_cache_dir_is_the_keyed_folder_whatever_is_imported_first(first_import, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
@@ -39,9 +46,7 @@ def test_px4_link_has_its_per_step_code_compiled_before_it_listens():
              "      px4_exchange.serve_switching, px4_exchange.set_sensor_records, px4_exchange._new_records];"
              "print([f.__name__ for f in fs if not f.signatures],"
              "      sorted(k for k, f in px4_exchange.SERVES.items() if f.signatures)); link.close()")
-    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[] ['switching']"
+    assert _probe(probe) == "[] ['switching']"
 
 
 def test_the_codec_a_cold_main_process_compiles_is_the_one_the_link_uses():
@@ -56,9 +61,7 @@ def test_the_codec_a_cold_main_process_compiles_is_the_one_the_link_uses():
              "compile_codec(airframe); before = [len(f.signatures) for f in fs];"
              "Px4Link(airframe, port=0, log=lambda s: None).close();"
              "print(before, [len(f.signatures) for f in fs])")
-    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[1, 1, 1, 1, 1] [1, 1, 1, 1, 1]"
+    assert _probe(probe) == "[1, 1, 1, 1, 1] [1, 1, 1, 1, 1]"
 
 
 def test_ardupilot_link_has_its_per_step_code_compiled_before_it_listens():
@@ -89,6 +92,4 @@ run_loop(plant, link, Pacer(None), max_steps=20)
 print(before, [len(f.signatures) for f in fs])
 link.close()
 """
-    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[1, 1, 1, 1] [1, 1, 1, 1]"
+    assert _probe(probe) == "[1, 1, 1, 1] [1, 1, 1, 1]"
