@@ -19,6 +19,7 @@ written against this kernel can go below.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import select
@@ -30,11 +31,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
+from mavlink_bridge import px4_exchange
 from mavlink_bridge.px4 import Encoder, Px4Link, pack_hil_sensor
 from sitl.airframe import load_airframe, resolve_airframe_path
 from sitl.daemon import LoopStats, Pacer, run_loop
+from sitl.kernel import STEP_OK, unpack
 from sitl.plant import Plant
+from sitl.rigid_body import RATE, VEL
 from sitl.sensors import HAS_ACCEL, HAS_GYRO, Home, SensorConfig, SensorSample
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -153,3 +158,53 @@ def bench_lockstep(airframe_path, steps: int = 3000, repeats: int = 3) -> list[d
             socket_floor_us(steps, daemon_cpu, partner_cpu) for _ in range(repeats)), 1)
         rows.append({"placement": name, **row})
     return rows
+
+
+@njit(cache=True)
+def _at_rest(buffer, layout, rotor_cmd, servo_cmd, wind_ned, dt, n_sub, home_alt):
+    """A plant step that holds the vehicle still where it is (no velocity, rotation or acceleration):
+    the no-physics partner's."""
+    state, out, _, _, _ = unpack(buffer, layout)
+    for a in range(3):
+        state.x[VEL + a] = 0.0
+        state.x[RATE + a] = 0.0
+        out.accel_ned[a] = 0.0
+    return STEP_OK
+
+
+@njit(cache=True, nogil=True)
+def serve_at_rest(max_steps, until_us, records, sock):
+    return px4_exchange._serve(_at_rest, max_steps, until_us, records, sock)
+
+
+def null_simulator(port: int, airframe_name: str = "quad_x") -> tuple[Plant, Px4Link]:
+    """The daemon's own plant and link, with a step that leaves the vehicle at rest once lockstep
+    is engaged (serve_at_rest), compiled before the port opens."""
+    airframe = load_airframe(resolve_airframe_path(airframe_name))
+    home = Home.from_env()
+    plant = Plant(airframe, home_altitude_m=home.alt_m)
+    plant.warm_up()
+    link = Px4Link(airframe, port=port, home=home, plant=plant, log=lambda s: None)
+    link._serve_kernel = serve_at_rest
+    link._warm_up_codec()
+    return plant, link
+
+
+def serve_null_simulator(port: int) -> int:
+    """The other way round: a simulator with no physics for a real PX4 (``sitl bench --px4-build``'s
+    floor row). PX4 gets the sensors of a vehicle standing still on the ground (with their noise, so
+    that nothing is stale) at once for every HIL_ACTUATOR_CONTROLS: its round trip over loopback TCP
+    and its own work alone. Serves until it is killed."""
+    plant, link = null_simulator(port)
+    try:
+        run_loop(plant, link, Pacer(None))
+    finally:
+        link.close()
+    return 0
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(prog="python -m mavlink_bridge.px4_bench")
+    p.add_argument("--null-simulator", type=int, required=True, metavar="PORT",
+                   help="play a physics-free simulator for PX4 on TCP PORT")
+    sys.exit(serve_null_simulator(p.parse_args().null_simulator))

@@ -9,6 +9,8 @@ station, ``mavlink_bridge.autopilot_client``):
   ``sitl run --fast`` in lockstep (PX4 gets the same speed factor: it only scales its timeouts).
 - ArduCopter: ``--model quad --speedup S`` against ``--model JSON --speedup S`` with ``sitl run``,
   at every SIM_RATE_HZ asked for, the same rate on both sides.
+- Both: the autopilot idle against a partner without physics (``--null-simulator`` of
+  ardupilot_bench and px4_bench), the most any simulator in another process reaches over that link.
 
 Speed = autopilot boot time advanced (``GLOBAL_POSITION_INT.time_boot_ms``, sim time on both stacks)
 over the wall time of a window of ``window_s``. The daemon's CPU per step is its own stop line
@@ -131,8 +133,9 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
                 rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log)))
             log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, a JSON partner without physics "
                 "(the round trip alone)")
-            rows.append(Row("ArduCopter", "no-physics partner", rate, _floor_speed(binary, speedup, rate, n, gcs,
-                                                                                     window_s, log), float("nan")))
+            floor = _floor_speed("mavlink_bridge.ardupilot_bench", 9002 + 10 * n,
+                                 _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n), gcs, window_s, log)
+            rows.append(Row("ArduCopter", "no-physics partner", rate, floor, float("nan")))
             for airframe in airframes:
                 log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
                 params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
@@ -144,14 +147,15 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
     return rows
 
 
-def _floor_speed(binary: Path, speedup: float, rate: int, instance: int, gcs: str, window_s: float, log) -> float:
-    """ArduCopter's idle speed against ``ardupilot_bench.serve_null_simulator``: what any simulator on
-    the other end of its JSON link can reach at most on this machine (it cannot take off: no hover)."""
-    partner = subprocess.Popen([sys.executable, "-m", "mavlink_bridge.ardupilot_bench", "--null-simulator",
-                                str(9002 + 10 * instance)], cwd=PROJECT)
+def _floor_speed(partner_module: str, port: int, autopilot, url: str, window_s: float, log) -> float:
+    """The autopilot's idle speed against a partner without physics (``python -m partner_module
+    --null-simulator port``: ardupilot_bench's or px4_bench's): what any simulator on the other end of
+    its link can reach at most on this machine (it cannot take off: no hover). ``autopilot`` is the
+    context manager that runs the autopilot."""
+    partner = subprocess.Popen([sys.executable, "-m", partner_module, "--null-simulator", str(port)], cwd=PROJECT)
     try:
-        with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, instance):
-            ap = AutopilotClient(gcs, timeout_s=120, log=lambda s: None)
+        with autopilot:
+            ap = AutopilotClient(url, timeout_s=120, log=lambda s: None)
             try:
                 ap.wait_for("a position report", lambda: "GLOBAL_POSITION_INT" in ap.last, 300)
                 ap.pump(10.0)              # past its start-up, as the other rows (wait_ready)
@@ -178,6 +182,11 @@ def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, air
         with _Px4Run(build, None, n, {"PX4_SIMULATOR": "sihsim", "PX4_SYS_AUTOSTART": PX4_SIH_AUTOSTART,
                                       "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
             rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
+        log(f"PX4 lockstep with a partner without physics (the round trip alone; quad_x, instance {n})")
+        floor = _floor_speed("mavlink_bridge.px4_bench", 4560 + n,
+                             _Px4Run(build, "quad_x", n, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}), url,
+                             window_s, log)
+        rows.append(Row("PX4", "no-physics partner", None, floor, float("nan")))
         for airframe in airframes:
             log(f"PX4 lockstep with sitl run --fast {airframe} (instance {n})")
             with SimDaemon(airframe, "px4", n, extra_args=["--fast"]) as daemon:

@@ -300,3 +300,24 @@ def test_an_unpaced_loop_serves_many_steps_a_call_with_the_bytes_of_the_python_p
     assert sum(calls) == link.stats.exchanged_steps >= STEPS - 2 - FALL_BACKS - 12
     assert max(calls) == 100                # up to the next monitoring call, no further
     assert len(calls) < STEPS // 10         # not one call a step
+
+
+def test_the_no_physics_partner_serves_the_vehicle_at_rest_whatever_the_controls():
+    """sitl bench's PX4 floor row (px4_bench.serve_null_simulator): the stand-in commands a take-off,
+    the partner answers every HIL_SENSOR from a vehicle that stays where it stood."""
+    from mavlink_bridge.px4_bench import null_simulator
+    plant, link = null_simulator(0)
+    plant.reset()
+    rest = plant.x[:6].copy()                    # where run_loop puts it (position, velocity)
+    px4 = _Px4StandIn(False)
+    px4.address = link.transport.address
+    px4.start()
+    try:
+        run_loop(plant, link, Pacer(None), max_steps=400)
+    finally:
+        link.close()
+        px4.stop.set()
+        px4.join(10)
+    assert px4.error is None and link.stats.exchanged_steps > 350
+    assert link.stats.sensor_messages == 400 and link.armed           # armed, full take-off thrust asked
+    assert np.allclose(plant.x[:3], rest[:3], atol=1e-3) and not plant.x[3:6].any()     # where it stood, still
