@@ -5,7 +5,8 @@ A log directory (``<base>/<UTC date-time>-<airframe>-<instance>/``) holds
   time as a big-endian uint64 of microseconds since the Unix epoch (the format MAVProxy writes and
   pymavlink's ``mavutil.mavlink_connection(path)`` / mavlogdump.py / MAVExplorer read). The time is
   the run's wall-clock start plus the *sim* time, so replay tools show sim time.
-- ``truth.csv``: one row per ``rate_hz`` of sim time (0: every step): position, velocity, quaternion,
+- ``truth.csv``: one row per ``rate_hz`` of sim time (0: every step), on its grid (the first step,
+  then the first step at or after each multiple of the interval): position, velocity, quaternion,
   Euler angles, body rates, acceleration, specific force, air density, altitude, wind, ground
   contact, battery voltage/current/SOC/consumed charge, and per rotor its speed (rpm), thrust, DC
   current and, where the fidelity has them, phase currents (``switching``) or the line current of
@@ -153,7 +154,10 @@ class TruthLog:
         self._last_us = t
         if self.closed or self.stopped or t < self._next_us:
             return
-        self._next_us = t + self.interval_us if self.interval_us else t
+        # on the sim clock's grid of the interval, as the monitoring streams are: the rows then fall
+        # on the steps the daemon calls in anyway (a row half an interval off the streams' grid
+        # doubled the monitoring calls, on the step's critical path)
+        self._next_us = (t // self.interval_us + 1) * self.interval_us if self.interval_us else t
         roll, pitch, yaw = euler_from_quaternion(truth.quaternion_wxyz)
         row = [f"{t * 1e-6:.6f}"]
         values = [*truth.position_ned_m, *truth.velocity_ned_m_s, *truth.quaternion_wxyz, math.degrees(roll),
