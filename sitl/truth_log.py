@@ -91,8 +91,11 @@ class TruthLog:
                      "csv_rate_hz": rate_hz, **(info or {}), "events": []}
         self._tlog = open(self.dir / TLOG_NAME, "wb")
         self._csv_file = open(self.dir / CSV_NAME, "w", newline="")
-        self._csv = csv.writer(self._csv_file)
-        self._write_row(csv_columns(plant.airframe, plant.fidelity), 0)
+        columns = csv_columns(plant.airframe, plant.fidelity)
+        self._write_line(",".join(columns) + "\r\n", 0)
+        # a row: the time to the microsecond, every value to 7 significant digits (one format, one
+        # call: formatting value by value was most of a monitoring call's time)
+        self._row_format = ",".join(["%.6f"] + ["%.7g"] * (len(columns) - 1)) + "\r\n"
         self._next_us = 0
         self._last_us = -1
         self.closed = False
@@ -123,10 +126,11 @@ class TruthLog:
         self.bytes_written += n
         return True
 
-    def _write_row(self, row: list[str], sim_us: int) -> None:
-        if self._room_for(sum(map(len, row)) + len(row) + 1, sim_us):      # commas and CR LF
+    def _write_line(self, line: str, sim_us: int) -> None:
+        """One CSV line, CR LF ended (what the csv module's default dialect writes)."""
+        if self._room_for(len(line), sim_us):
             try:
-                self._csv.writerow(row)
+                self._csv_file.write(line)
             except OSError as e:
                 self._stop(f"cannot write {self.csv_path}: {e.strerror or e}", sim_us)
 
@@ -159,24 +163,21 @@ class TruthLog:
         # doubled the monitoring calls, on the step's critical path)
         self._next_us = (t // self.interval_us + 1) * self.interval_us if self.interval_us else t
         roll, pitch, yaw = euler_from_quaternion(truth.quaternion_wxyz)
-        row = [f"{t * 1e-6:.6f}"]
-        values = [*truth.position_ned_m, *truth.velocity_ned_m_s, *truth.quaternion_wxyz, math.degrees(roll),
-                  math.degrees(pitch), math.degrees(yaw), *truth.angular_velocity_frd_rad_s,
-                  *truth.acceleration_ned_m_s2, *truth.specific_force_frd_m_s2, truth.air_density_kg_m3,
-                  truth.altitude_amsl_m, *truth.wind_ned_m_s, int(truth.on_ground), truth.battery_voltage_v,
-                  truth.battery_current_a, truth.battery_soc, truth.battery_consumed_mah]
-        thrusts = self.plant.thrusts_n
+        rotors = [truth.rotor_speed_rad_s * (60.0 / (2.0 * math.pi)), self.plant.thrusts_n, truth.motor_current_a]
         drive = self.plant.drive_state
-        rpm = truth.rotor_speed_rad_s * 60.0 / (2.0 * math.pi)
-        for i in range(len(rpm)):
-            values += [rpm[i], thrusts[i], truth.motor_current_a[i]]
-            if self.fidelity == "switching":
-                values += list(drive[i, propulsion.IA:propulsion.IC + 1])
-            elif self.fidelity == "averaged":
-                values.append(drive[i, propulsion.IA])
-        values += list(np.degrees(truth.servo_angle_rad))
-        row += [f"{float(v):.7g}" for v in values]
-        self._write_row(row, t)
+        if self.fidelity == "switching":
+            rotors += [drive[:, k] for k in range(propulsion.IA, propulsion.IC + 1)]
+        elif self.fidelity == "averaged":
+            rotors.append(drive[:, propulsion.IA])
+        values = [t * 1e-6, *truth.position_ned_m.tolist(), *truth.velocity_ned_m_s.tolist(),
+                  *truth.quaternion_wxyz.tolist(), math.degrees(roll), math.degrees(pitch), math.degrees(yaw),
+                  *truth.angular_velocity_frd_rad_s.tolist(), *truth.acceleration_ned_m_s2.tolist(),
+                  *truth.specific_force_frd_m_s2.tolist(), float(truth.air_density_kg_m3),
+                  float(truth.altitude_amsl_m), *truth.wind_ned_m_s.tolist(), float(truth.on_ground),
+                  float(truth.battery_voltage_v), float(truth.battery_current_a), float(truth.battery_soc),
+                  float(truth.battery_consumed_mah), *np.column_stack(rotors).ravel().tolist(),
+                  *np.degrees(truth.servo_angle_rad).tolist()]
+        self._write_line(self._row_format % tuple(values), t)
 
     def close(self) -> None:
         if self.closed:

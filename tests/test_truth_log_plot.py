@@ -210,3 +210,41 @@ def test_a_full_disk_stops_the_log_with_one_warning_and_the_vehicle_flies_on(tmp
     log.close()
     assert len(said) == 1 and "No space left on device" in said[0] and "the vehicle flies on" in said[0], said
     assert log.stopped and plant.truth().time_us == 500 * 4000
+
+
+@pytest.mark.parametrize("name, fidelity", [("tricopter", "switching"), ("tricopter", "averaged"), ("quad_x", None)])
+def test_each_csv_row_is_what_the_csv_module_writes_of_its_values(tmp_path, name, fidelity):
+    """The row is written with one format string (truth_log.TruthLog.record): byte for byte what
+    csv.writer writes of the values one by one, time to the microsecond, the rest to 7 significant
+    digits, per rotor its rpm, thrust, DC current and (switching) phase or (averaged) line currents."""
+    import csv
+    import io
+
+    from sitl import propulsion
+    from sitl.truth_log import CSV_NAME, TruthLog
+    from sitl.rotations import euler_from_quaternion
+    a = load_airframe(resolve_airframe_path(name))
+    plant = Plant(a, fidelity=fidelity)
+    log = TruthLog(tmp_path, plant, rate_hz=0.0)
+    expected = io.StringIO()
+    reference = csv.writer(expected)
+    reference.writerow(csv_columns(a, plant.fidelity))
+    cmd = ActuatorCommands(np.linspace(0.4, 0.9, plant.n_rotors), np.full(plant.n_servos, 0.2))
+    for _ in range(150):
+        plant.step(cmd, 4000)
+        t = plant.truth()
+        log.record(t)
+        roll, pitch, yaw = euler_from_quaternion(t.quaternion_wxyz)
+        values = [*t.position_ned_m, *t.velocity_ned_m_s, *t.quaternion_wxyz, *np.degrees([roll, pitch, yaw]),
+                  *t.angular_velocity_frd_rad_s, *t.acceleration_ned_m_s2, *t.specific_force_frd_m_s2,
+                  t.air_density_kg_m3, t.altitude_amsl_m, *t.wind_ned_m_s, int(t.on_ground), t.battery_voltage_v,
+                  t.battery_current_a, t.battery_soc, t.battery_consumed_mah]
+        for i in range(plant.n_rotors):
+            values += [t.rotor_speed_rad_s[i] * 60 / (2 * math.pi), plant.thrusts_n[i], t.motor_current_a[i]]
+            values += list(plant.drive_state[i, propulsion.IA:propulsion.IC + 1]) if plant.fidelity == "switching" \
+                else [plant.drive_state[i, propulsion.IA]] if plant.fidelity == "averaged" else []
+        values += list(np.degrees(t.servo_angle_rad))
+        reference.writerow([f"{t.time_us * 1e-6:.6f}"] + [f"{float(v):.7g}" for v in values])
+    log.close()
+    written = (tmp_path / CSV_NAME).read_bytes().decode()
+    assert written == expected.getvalue() and written.count("\r\n") == 151
