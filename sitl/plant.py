@@ -209,10 +209,13 @@ class Plant:
         propulsion.set_drive_fault(self.propulsion, rotor, open_phase, desync)
 
     def set_wind(self, wind_ned_m_s) -> None:
+        """The wind (NED, m/s) from the next step on; the monitoring sets it on each of its calls, so
+        the check is on Python floats (numpy's per-call overhead was 11 us of it)."""
         w = np.asarray(wind_ned_m_s, float)
-        if w.shape != (3,) or not np.all(np.isfinite(w)):
+        values = w.tolist() if w.shape == (3,) else None
+        if values is None or not (math.isfinite(values[0]) and math.isfinite(values[1]) and math.isfinite(values[2])):
             raise ValueError(f"wind must be three finite numbers (NED, m/s), got {wind_ned_m_s!r}")
-        self.wind_ned[:] = w                  # in place: Plant.outputs and the step read this array
+        self.wind_ned[0], self.wind_ned[1], self.wind_ned[2] = values   # in place: Plant.outputs and the step read it
 
     def step(self, commands: ActuatorCommands, dt_us: int) -> None:
         """Advance by dt_us microseconds holding the commands."""
