@@ -417,9 +417,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The program (argv None: sys.argv) or an in-process call (tests)."""
+def main(argv: list[str] | None = None, stop_by_exit: bool = False) -> int:
+    """The program (argv None: sys.argv) or an in-process call (tests). ``stop_by_exit`` (``python -m
+    sitl.cli``): a stop signal raises SystemExit(128 + signal) from here on, which each command
+    handles (a campaign stops its flights), but for ``sitl run``: it keeps the exit-at-once handler of
+    the imports until it installs its own (daemon.run_command), as nothing is open before that. A
+    SystemExit raised there lands in a lazy import (numba's, for announce_compiles), where it became
+    "ImportError: initialization failed" or was swallowed by a destructor and the daemon ran on
+    (fresh-clone CI, a stop 1 s after the start)."""
     args = build_parser().parse_args(argv)
+    if stop_by_exit and args.func is not cmd_run:
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: sys.exit(128 + signum))
     from .compile_notice import announce_compiles
     announce_compiles()          # a cold numba cache compiles for tens of seconds: say what, as it happens
     try:
@@ -437,8 +447,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # imports done: from here a stop signal raises SystemExit(128 + signal), which each command
-    # handles (sitl run replaces it with its own handlers; a campaign stops its flights)
-    for _sig in (_signal.SIGINT, _signal.SIGTERM):
-        _signal.signal(_sig, lambda signum, frame: sys.exit(128 + signum))
-    sys.exit(main())
+    sys.exit(main(stop_by_exit=True))
