@@ -15,7 +15,8 @@ Identity: sysid 200 + N by default (modulo 55, to stay below 255; PX4 instances 
 (MAV_COMP_ID_AUTOPILOT1), HEARTBEAT type from the rotor count (tricopter, quadrotor, hexarotor,
 octorotor) with autopilot MAV_AUTOPILOT_GENERIC: QGroundControl ignores MAV_AUTOPILOT_INVALID
 heartbeats when it creates vehicles, so it shows the plant as a second vehicle beside the
-autopilot. MAVLink 2, common dialect (plus ESC_INFO/ESC_STATUS, esc_messages.py).
+autopilot. MAVLink 2, common dialect (plus ESC_INFO/ESC_STATUS, esc_messages.py); the streams are packed
+by frame_writer.py (pymavlink's bytes without its message objects), the replies by pymavlink.
 
 Stream (rates in Hz of *sim* time, configurable, changed live by MAV_CMD_SET_MESSAGE_INTERVAL):
 HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION (body->NED, w x y z), LOCAL_POSITION_NED,
@@ -79,6 +80,7 @@ from mavlink_bridge.link import (WARN_INTERVAL_S, RateLimitedWarning, format_ref
                                  message_interval_us)
 from mavlink_bridge.esc_messages import (ESC_CONNECTION_TYPE_PPM, ESC_FAILURE_GENERIC, ESC_INFO,  # noqa: E402
                                          ESC_INFO_ID, ESC_STATUS, ESC_STATUS_ID, INT16_MAX)
+from mavlink_bridge.frame_writer import FrameWriter  # noqa: E402
 from sitl.rotations import euler_from_quaternion  # noqa: E402
 from sitl.sensors import Home, MapProjection  # noqa: E402
 from sitl.sim_params import ParamError, ParamTable  # noqa: E402
@@ -105,6 +107,17 @@ STATE_CHANGING = frozenset({mavlink.MAVLINK_MSG_ID_PARAM_SET, mavlink.MAVLINK_MS
                             mavlink.MAVLINK_MSG_ID_COMMAND_INT, mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
 SIGNING_EPOCH_UNIX_S = 1420070400            # MAVLink 2 signing timestamps: 10 us units since 2015-01-01
 NEW_STREAM_SLACK = 6_000_000                 # a new stream may start up to a minute behind us (pymavlink)
+_HEARTBEAT = FrameWriter.layout(mavlink.MAVLink_heartbeat_message)
+_SYS_STATUS = FrameWriter.layout(mavlink.MAVLink_sys_status_message)
+_ATTITUDE = FrameWriter.layout(mavlink.MAVLink_attitude_message)
+_ATTITUDE_QUATERNION = FrameWriter.layout(mavlink.MAVLink_attitude_quaternion_message)
+_LOCAL_POSITION_NED = FrameWriter.layout(mavlink.MAVLink_local_position_ned_message)
+_GLOBAL_POSITION_INT = FrameWriter.layout(mavlink.MAVLink_global_position_int_message)
+_BATTERY_STATUS = FrameWriter.layout(mavlink.MAVLink_battery_status_message)
+_ESC_STATUS = FrameWriter.layout(ESC_STATUS)
+_ESC_INFO = FrameWriter.layout(ESC_INFO)
+_NAMED_VALUE_FLOAT = FrameWriter.layout(mavlink.MAVLink_named_value_float_message)
+_WIND_COV = FrameWriter.layout(mavlink.MAVLink_wind_cov_message)
 
 
 def signing_key(passphrase: str) -> bytes:
@@ -244,6 +257,8 @@ class MonitorLink:
             us = round(1e6 / hz) if hz > 0 else 0
             self.streams[name] = _Stream(us, us)
         self._once: set[str] = set()
+        self._frame = FrameWriter(self.mav).frame
+        self._stream_frames = {name: getattr(self, "_frames_" + name.lower()) for name in DEFAULT_RATES_HZ}
         self._esc_counter = 0
         self._truth: Truth | None = None
         self._last_sim_us = -1
@@ -268,17 +283,25 @@ class MonitorLink:
         return self._truth.time_us if self._truth is not None else 0
 
     def _send(self, msg, to=None) -> None:
+        """A pymavlink message (the replies, STATUSTEXT) to ``to``, or to every peer and target."""
         with self._send_lock:
             frame = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256
-            if self.tlog is not None:
-                self.tlog(frame, self._sim_us())
-            for addr in ([to] if to is not None else self.peers + self.targets):
+            self._emit((frame,), to)
+
+    def _emit(self, frames, to=None) -> None:
+        """Frames into the .tlog and out (under _send_lock: the sequence numbers are the receiver thread's too)."""
+        if self.tlog is not None:
+            sim_us = self._sim_us()
+            for frame in frames:
+                self.tlog(frame, sim_us)
+        for addr in ([to] if to is not None else self.peers + self.targets):
+            for frame in frames:
                 try:
                     self.sock.sendto(frame, addr)
                 except OSError:
                     pass                      # a peer that went away: UDP, nothing to do
-            self.stats.sent += 1
+        self.stats.sent += len(frames)
 
     def _statustext(self, severity: int, text: str, to=None) -> None:
         self._send(self.mav.statustext_encode(severity, text[:50].encode()), to)
@@ -302,22 +325,27 @@ class MonitorLink:
     def _send_stream(self, name: str, tr: Truth | None) -> None:
         if self.tlog is None and not self.peers and not self.targets:
             return                             # nobody to tell: skip the packing
-        for msg in getattr(self, "_msg_" + name.lower())(tr):
-            self._send(msg)
+        with self._send_lock:
+            self._emit(self._stream_frames[name](tr))
         if name == "HEARTBEAT":
             self._last_heartbeat_wall = time.monotonic()
 
-    def _msg_heartbeat(self, tr: Truth):
+    # One method a stream: its frames, packed by FrameWriter from the values in wire order (the
+    # field order of the message's unpacker: by type size, extensions last; frame_writer.py).
+    def _frames_heartbeat(self, tr: Truth | None):
         state = mavlink.MAV_STATE_STANDBY if tr is None or tr.on_ground else mavlink.MAV_STATE_ACTIVE
-        yield self.mav.heartbeat_encode(self.mav_type, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, state)
+        # custom_mode, type, autopilot, base_mode, system_status, mavlink_version
+        return (self._frame(_HEARTBEAT, 0, self.mav_type, mavlink.MAV_AUTOPILOT_GENERIC, 0, state, 3),)
 
-    def _msg_sys_status(self, tr: Truth):
-        yield self.mav.sys_status_encode(
-            0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
-            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
-            _scaled_int(tr.battery_soc, 100, 0, 100, -1), 0, min(self.stats.malformed, UINT16_MAX),
+    def _frames_sys_status(self, tr: Truth):
+        # sensors present, enabled, health, load, voltage, current, drop rate, errors_comm, errors 1-4,
+        # battery remaining (then the extended sensor fields, zero)
+        return (self._frame(
+            _SYS_STATUS, 0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
+            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1), 0, min(self.stats.malformed, UINT16_MAX),
             min(sum(self._report_link_refusals().values()), UINT16_MAX),
-            min(sum(self.stats.refused.values()), UINT16_MAX), 0, 0)
+            min(sum(self.stats.refused.values()), UINT16_MAX), 0, 0, _scaled_int(tr.battery_soc, 100, 0, 100, -1),
+            0, 0, 0),)
 
     def _report_link_refusals(self) -> dict:
         """The autopilot link's refusals; a STATUSTEXT when they started or grew (rate-limited)."""
@@ -329,30 +357,33 @@ class MonitorLink:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"link refused {format_refusals(refusals)}")
         return refusals
 
-    def _msg_attitude(self, tr: Truth):
+    def _frames_attitude(self, tr: Truth):
         roll, pitch, yaw = euler_from_quaternion(tr.quaternion_wxyz)
-        w = tr.angular_velocity_frd_rad_s
-        yield self.mav.attitude_encode(tr.time_us // 1000 & 0xFFFFFFFF, roll, pitch, yaw, w[0], w[1], w[2])
+        p, q, r = tr.angular_velocity_frd_rad_s.tolist()
+        return (self._frame(_ATTITUDE, tr.time_us // 1000 & 0xFFFFFFFF, roll, pitch, yaw, p, q, r),)
 
-    def _msg_attitude_quaternion(self, tr: Truth):
-        q, w = tr.quaternion_wxyz, tr.angular_velocity_frd_rad_s
-        yield self.mav.attitude_quaternion_encode(tr.time_us // 1000 & 0xFFFFFFFF, q[0], q[1], q[2], q[3],
-                                                  w[0], w[1], w[2])
+    def _frames_attitude_quaternion(self, tr: Truth):
+        # time, q1..q4, rates, repr_offset_q (zero: none)
+        return (self._frame(_ATTITUDE_QUATERNION, tr.time_us // 1000 & 0xFFFFFFFF, *tr.quaternion_wxyz.tolist(),
+                            *tr.angular_velocity_frd_rad_s.tolist(), 0.0, 0.0, 0.0, 0.0),)
 
-    def _msg_local_position_ned(self, tr: Truth):
-        p, v = tr.position_ned_m, tr.velocity_ned_m_s
-        yield self.mav.local_position_ned_encode(tr.time_us // 1000 & 0xFFFFFFFF, p[0], p[1], p[2], v[0], v[1], v[2])
+    def _frames_local_position_ned(self, tr: Truth):
+        return (self._frame(_LOCAL_POSITION_NED, tr.time_us // 1000 & 0xFFFFFFFF, *tr.position_ned_m.tolist(),
+                            *tr.velocity_ned_m_s.tolist()),)
 
-    def _msg_global_position_int(self, tr: Truth):
-        p, v = tr.position_ned_m, tr.velocity_ned_m_s
-        lat, lon = self.projection.reproject(float(p[0]), float(p[1]))
+    def _frames_global_position_int(self, tr: Truth):
+        north, east, down = tr.position_ned_m.tolist()
+        lat, lon = self.projection.reproject(north, east)
         yaw = euler_from_quaternion(tr.quaternion_wxyz)[2]
-        yield self.mav.global_position_int_encode(
-            tr.time_us // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
-            _scaled_int(tr.altitude_amsl_m, 1000, -2 ** 31, 2 ** 31 - 1, 0), _scaled_int(-p[2], 1000, -2 ** 31, 2 ** 31 - 1, 0),
-            *(_scaled_int(c, 100, -32768, 32767, 0) for c in v), round(math.degrees(yaw) * 100) % 36000)
+        vn, ve, vd = tr.velocity_ned_m_s.tolist()
+        return (self._frame(
+            _GLOBAL_POSITION_INT, tr.time_us // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
+            _scaled_int(tr.altitude_amsl_m, 1000, -2 ** 31, 2 ** 31 - 1, 0),
+            _scaled_int(-down, 1000, -2 ** 31, 2 ** 31 - 1, 0), _scaled_int(vn, 100, -32768, 32767, 0),
+            _scaled_int(ve, 100, -32768, 32767, 0), _scaled_int(vd, 100, -32768, 32767, 0),
+            round(math.degrees(yaw) * 100) % 36000),)
 
-    def _msg_battery_status(self, tr: Truth):
+    def _frames_battery_status(self, tr: Truth):
         mv = _scaled_int(tr.battery_voltage_v, 1000, 0, 2 * (UINT16_MAX - 1), UINT16_MAX)
         cells = [UINT16_MAX] * 10
         if mv == UINT16_MAX:
@@ -367,43 +398,51 @@ class MonitorLink:
                  if soc > 0.1 else mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL if soc > 0.05
                  else mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY)
         energy = self.energy_j() if self.energy_j is not None else math.nan
-        yield self.mav.battery_status_encode(
-            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, INT16_MAX, cells,
-            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1),
-            _scaled_int(tr.battery_consumed_mah, 1, -2 ** 31, 2 ** 31 - 1, -1),
-            _scaled_int(energy, 0.01, -2 ** 31, 2 ** 31 - 1, -1), _scaled_int(soc, 100, 0, 100, -1), 0, state)
+        # consumed mAh, consumed energy (hJ), temperature, cells, current, id, function, type, remaining %,
+        # time remaining, charge state, (extension) cells 11-14, mode, faults
+        return (self._frame(
+            _BATTERY_STATUS, _scaled_int(tr.battery_consumed_mah, 1, -2 ** 31, 2 ** 31 - 1, -1),
+            _scaled_int(energy, 0.01, -2 ** 31, 2 ** 31 - 1, -1), INT16_MAX, *cells,
+            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1), 0, mavlink.MAV_BATTERY_FUNCTION_ALL,
+            mavlink.MAV_BATTERY_TYPE_LIPO, _scaled_int(soc, 100, 0, 100, -1), 0, state, 0, 0, 0, 0, 0, 0),)
 
-    def _esc_groups(self):
-        for first in range(0, self.n_rotors, 4):
-            yield first, list(range(first, min(first + 4, self.n_rotors)))
-
-    def _msg_esc_status(self, tr: Truth):
-        rpm = tr.rotor_speed_rad_s * 60.0 / (2.0 * math.pi)
+    def _frames_esc_status(self, tr: Truth):
+        rpm = (tr.rotor_speed_rad_s * (60.0 / (2.0 * math.pi))).tolist()
         v = tr.battery_voltage_v if math.isfinite(tr.battery_voltage_v) else 0.0
-        for first, idx in self._esc_groups():
+        current = [c if math.isfinite(c) else 0.0 for c in tr.motor_current_a.tolist()]
+        frames = []
+        for first in range(0, self.n_rotors, 4):          # four ESCs a message, the last one padded
+            idx = range(first, min(first + 4, self.n_rotors))
             pad = [0] * (4 - len(idx))
-            yield ESC_STATUS(first, tr.time_us, [round(float(rpm[i])) for i in idx] + pad, [v] * len(idx) + pad,
-                             [float(tr.motor_current_a[i]) if math.isfinite(tr.motor_current_a[i]) else 0.0
-                              for i in idx] + pad)
+            # time, rpm[4], voltage[4], current[4], index
+            frames.append(self._frame(_ESC_STATUS, tr.time_us, *[round(rpm[i]) for i in idx], *pad,
+                                      *[v] * len(idx), *pad, *[current[i] for i in idx], *pad, first))
+        return frames
 
-    def _msg_esc_info(self, tr: Truth):
+    def _frames_esc_info(self, tr: Truth):
         failed = np.asarray(self.faults.motor_failed, bool) if self.faults is not None else np.zeros(self.n_rotors, bool)
-        for first, idx in self._esc_groups():
+        frames = []
+        for first in range(0, self.n_rotors, 4):
+            idx = range(first, min(first + 4, self.n_rotors))
             pad = [0] * (4 - len(idx))
             online = sum(1 << k for k, i in enumerate(idx) if not failed[i])
-            flags = [ESC_FAILURE_GENERIC if failed[i] else 0 for i in idx] + pad
             self._esc_counter = (self._esc_counter + 1) % (UINT16_MAX + 1)
-            yield ESC_INFO(first, tr.time_us, self._esc_counter, self.n_rotors, ESC_CONNECTION_TYPE_PPM, online,
-                           flags, [0, 0, 0, 0], [INT16_MAX] * 4)
+            # time, error counts[4], counter, failure flags[4], temperatures[4], index, count, connection, online
+            frames.append(self._frame(_ESC_INFO, tr.time_us, 0, 0, 0, 0, self._esc_counter,
+                                      *[ESC_FAILURE_GENERIC if failed[i] else 0 for i in idx], *pad,
+                                      *[INT16_MAX] * 4, first, self.n_rotors, ESC_CONNECTION_TYPE_PPM, online))
+        return frames
 
-    def _msg_named_value_float(self, tr: Truth):
-        for k, angle in enumerate(tr.servo_angle_rad):
-            yield self.mav.named_value_float_encode(tr.time_us // 1000 & 0xFFFFFFFF, f"SRV{k + 1}_DEG".encode(),
-                                                    math.degrees(angle))
+    def _frames_named_value_float(self, tr: Truth):
+        t = tr.time_us // 1000 & 0xFFFFFFFF
+        # time, value, name
+        return [self._frame(_NAMED_VALUE_FLOAT, t, math.degrees(angle), f"SRV{k + 1}_DEG".encode())
+                for k, angle in enumerate(tr.servo_angle_rad.tolist())]
 
-    def _msg_wind_cov(self, tr: Truth):
-        w = tr.wind_ned_m_s
-        yield self.mav.wind_cov_encode(tr.time_us, w[0], w[1], w[2], 0.0, 0.0, tr.altitude_amsl_m, 0.0, 0.0)
+    def _frames_wind_cov(self, tr: Truth):
+        wn, we, wd = tr.wind_ned_m_s.tolist()
+        # time, wind NED, variances (0: unknown), altitude, accuracies (0: unknown)
+        return (self._frame(_WIND_COV, tr.time_us, wn, we, wd, 0.0, 0.0, tr.altitude_amsl_m, 0.0, 0.0),)
 
     # -- receiving -------------------------------------------------------------------------------
     def _receive_loop(self) -> None:

@@ -117,6 +117,58 @@ def test_esc_messages_have_the_common_xml_byte_layout():
     assert int.from_bytes(frame[-2:], "little") == crc.crc
 
 
+_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535), "int16_t": (-32768, 32767),
+           "uint32_t": (0, 2 ** 32 - 1), "int32_t": (-2 ** 31, 2 ** 31 - 1), "uint64_t": (0, 2 ** 64 - 1)}
+
+
+def _random_field(rng, kind: str, length: int):
+    """A random value of one MAVLink field (zeros often: the trailing-zero cut must be exercised)."""
+    def one():
+        if rng.random() < 0.4:
+            return 0.0 if kind == "float" else 0
+        if kind == "float":
+            return float(np.float32(rng.normal(0.0, 10.0 ** rng.integers(-3, 6))))
+        lo, hi = _RANGES[kind]
+        return int(rng.integers(lo, hi, endpoint=True, dtype=np.uint64 if kind == "uint64_t" else np.int64))
+    if kind == "char":
+        return bytes(rng.integers(65, 91, int(rng.integers(0, length + 1))).tolist())
+    return [one() for _ in range(length)] if length else one()
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_frame_writer_packs_the_bytes_pymavlink_packs(signed):
+    """Every message the monitoring streams, 300 random field sets each: FrameWriter's frame from the
+    values in wire order equals pymavlink's MAVLink_message.pack of the same values, signed or not."""
+    from mavlink_bridge.frame_writer import FrameWriter
+
+    rng = np.random.default_rng(7)
+    ours, theirs = (mavlink.MAVLink(None, srcSystem=201, srcComponent=1) for _ in range(2))
+    if signed:
+        for mav in (ours, theirs):
+            mav.signing.secret_key = monitor.signing_key("frames")
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = 3
+            mav.signing.timestamp = 123456789
+    writer = FrameWriter(ours)
+    streamed = [mavlink.mavlink_map[monitor.MESSAGE_IDS[name]] for name in monitor.DEFAULT_RATES_HZ]
+    for cls in streamed:
+        layout = writer.layout(cls)
+        for _ in range(300):
+            kinds = dict(zip(cls.fieldnames, cls.fieldtypes))          # pymavlink: declared order
+            fields = {name: _random_field(rng, kinds[name], length)     # ... array lengths: wire order
+                      for name, length in zip(cls.ordered_fieldnames, cls.array_lengths)}
+            msg = cls(*(fields[n] for n in cls.fieldnames))
+            expected = msg.pack(theirs)
+            theirs.seq = (theirs.seq + 1) % 256
+            wire = []
+            for name in cls.ordered_fieldnames:
+                value = fields[name]
+                wire += value if isinstance(value, list) else [value]
+            assert writer.frame(layout, *wire) == expected, cls.msgname
+            assert ours.seq == theirs.seq
+    assert ours.signing.timestamp == theirs.signing.timestamp
+
+
 def test_every_streamed_message_matches_the_truth(hover):
     c = hover.client()
     start = max(hover.truths)
