@@ -81,7 +81,6 @@ from mavlink_bridge.link import (WARN_INTERVAL_S, RateLimitedWarning, format_ref
 from mavlink_bridge.esc_messages import (ESC_CONNECTION_TYPE_PPM, ESC_FAILURE_GENERIC, ESC_INFO,  # noqa: E402
                                          ESC_INFO_ID, ESC_STATUS, ESC_STATUS_ID, INT16_MAX)
 from mavlink_bridge.frame_writer import FrameWriter  # noqa: E402
-from sitl.rotations import euler_from_quaternion  # noqa: E402
 from sitl.sensors import Home, MapProjection  # noqa: E402
 from sitl.sim_params import ParamError, ParamTable  # noqa: E402
 from sitl.types import Truth  # noqa: E402
@@ -358,7 +357,7 @@ class MonitorLink:
         return refusals
 
     def _frames_attitude(self, tr: Truth):
-        roll, pitch, yaw = euler_from_quaternion(tr.quaternion_wxyz)
+        roll, pitch, yaw = tr.euler_rad
         p, q, r = tr.angular_velocity_frd_rad_s.tolist()
         return (self._frame(_ATTITUDE, tr.time_us // 1000 & 0xFFFFFFFF, roll, pitch, yaw, p, q, r),)
 
@@ -374,7 +373,7 @@ class MonitorLink:
     def _frames_global_position_int(self, tr: Truth):
         north, east, down = tr.position_ned_m.tolist()
         lat, lon = self.projection.reproject(north, east)
-        yaw = euler_from_quaternion(tr.quaternion_wxyz)[2]
+        yaw = tr.euler_rad[2]
         vn, ve, vd = tr.velocity_ned_m_s.tolist()
         return (self._frame(
             _GLOBAL_POSITION_INT, tr.time_us // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),

@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from . import propulsion
-from .rotations import euler_from_quaternion
 from .types import Truth
 
 TLOG_NAME, CSV_NAME, RUN_NAME = "monitor.tlog", "truth.csv", "run.json"
@@ -96,6 +95,8 @@ class TruthLog:
         # a row: the time to the microsecond, every value to 7 significant digits (one format, one
         # call: formatting value by value was most of a monitoring call's time)
         self._row_format = ",".join(["%.6f"] + ["%.7g"] * (len(columns) - 1)) + "\r\n"
+        per_rotor = {"switching": 6, "averaged": 4}.get(plant.fidelity, 3)
+        self._rotor_columns = np.zeros((len(plant.airframe.rotors), per_rotor))
         self._next_us = 0
         self._last_us = -1
         self.closed = False
@@ -162,22 +163,23 @@ class TruthLog:
         # on the steps the daemon calls in anyway (a row half an interval off the streams' grid
         # doubled the monitoring calls, on the step's critical path)
         self._next_us = (t // self.interval_us + 1) * self.interval_us if self.interval_us else t
-        roll, pitch, yaw = euler_from_quaternion(truth.quaternion_wxyz)
-        rotors = [truth.rotor_speed_rad_s * (60.0 / (2.0 * math.pi)), self.plant.thrusts_n, truth.motor_current_a]
-        drive = self.plant.drive_state
+        roll, pitch, yaw = truth.euler_rad
+        rotors = self._rotor_columns            # per rotor: rpm, thrust, DC current, then phase or line currents
+        np.multiply(truth.rotor_speed_rad_s, 60.0 / (2.0 * math.pi), out=rotors[:, 0])
+        rotors[:, 1] = self.plant.thrusts_n
+        rotors[:, 2] = truth.motor_current_a
         if self.fidelity == "switching":
-            rotors += [drive[:, k] for k in range(propulsion.IA, propulsion.IC + 1)]
+            rotors[:, 3:] = self.plant.drive_state[:, propulsion.IA:propulsion.IC + 1]
         elif self.fidelity == "averaged":
-            rotors.append(drive[:, propulsion.IA])
-        values = [t * 1e-6, *truth.position_ned_m.tolist(), *truth.velocity_ned_m_s.tolist(),
+            rotors[:, 3] = self.plant.drive_state[:, propulsion.IA]
+        values = (t * 1e-6, *truth.position_ned_m.tolist(), *truth.velocity_ned_m_s.tolist(),
                   *truth.quaternion_wxyz.tolist(), math.degrees(roll), math.degrees(pitch), math.degrees(yaw),
                   *truth.angular_velocity_frd_rad_s.tolist(), *truth.acceleration_ned_m_s2.tolist(),
-                  *truth.specific_force_frd_m_s2.tolist(), float(truth.air_density_kg_m3),
-                  float(truth.altitude_amsl_m), *truth.wind_ned_m_s.tolist(), float(truth.on_ground),
-                  float(truth.battery_voltage_v), float(truth.battery_current_a), float(truth.battery_soc),
-                  float(truth.battery_consumed_mah), *np.column_stack(rotors).ravel().tolist(),
-                  *np.degrees(truth.servo_angle_rad).tolist()]
-        self._write_line(self._row_format % tuple(values), t)
+                  *truth.specific_force_frd_m_s2.tolist(), truth.air_density_kg_m3, truth.altitude_amsl_m,
+                  *truth.wind_ned_m_s.tolist(), float(truth.on_ground), truth.battery_voltage_v,
+                  truth.battery_current_a, truth.battery_soc, truth.battery_consumed_mah, *rotors.ravel().tolist(),
+                  *np.degrees(truth.servo_angle_rad).tolist())
+        self._write_line(self._row_format % values, t)
 
     def close(self) -> None:
         if self.closed:
