@@ -14,11 +14,12 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.optimize import fsolve
 
 from . import kernel, propulsion
 from .airframe import Airframe, AirframeError
-from .atmosphere import STANDARD_GRAVITY_M_S2
+from .atmosphere import isa
 from .faults import PlantFaults
 from .frame import R_THRUST_SCALE
 from .kernel import KernelParams
@@ -27,7 +28,10 @@ from .rotations import dcm_body_to_ned, quaternion_from_euler
 from .servo import S_RATE
 from .types import ActuatorCommands, Truth
 
-_GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
+# Plant.truth's array (fill_truth): the rigid state x[0:13] (rigid_body layout, the quaternion
+# normalised), then these; per rotor its speed, then per rotor its DC current, then per servo its angle
+T_ACCEL, T_FORCE, T_WIND = RIGID_STATE_SIZE, RIGID_STATE_SIZE + 3, RIGID_STATE_SIZE + 6
+T_RHO, T_ALT, T_GROUND, T_VOLT, T_CURR, T_SOC, T_MAH, T_ROTORS = range(RIGID_STATE_SIZE + 9, RIGID_STATE_SIZE + 17)
 
 
 def _kernel_array(values) -> np.ndarray:
@@ -82,6 +86,44 @@ def ground_equilibrium(params: KernelParams, n_state: int) -> np.ndarray:
     if ok != 1 or np.max(np.abs(residual(v))) > 1e-8:
         raise ValueError(f"landing gear has no static equilibrium ({msg}); check landing_gear.contact_points_m")
     return state(v)
+
+
+@njit(cache=True, _nrt=False, error_model="numpy")
+def fill_truth(buffer, layout, wind_ned, home_alt, at_start, t):
+    """Plant.truth's array t (the T_* layout) from the plant's buffer after a step: the quaternion
+    divided by its norm, the specific force R^T (a - g) with R the step's DCM (the unnormalised
+    quaternion's, as the kernel's), the battery readout; at_start (time 0, nothing stepped yet): the
+    air density of the ISA at the state's altitude and the vehicle on the ground. Each value is the
+    double the numpy expressions Plant.truth used before gave (tests/test_plant_step.py)."""
+    state, out, params = kernel.unpack(buffer, layout)[:3]
+    x, accel, dcm = state.x, out.accel_ned, out.dcm
+    n = state.drive.shape[0]
+    for i in range(RIGID_STATE_SIZE):
+        t[i] = x[i]
+    w, qx, qy, qz = x[QUAT], x[QUAT + 1], x[QUAT + 2], x[QUAT + 3]
+    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    for i in range(4):
+        t[QUAT + i] = x[QUAT + i] / norm
+    for i in range(3):
+        t[T_ACCEL + i] = accel[i]
+        t[T_WIND + i] = wind_ned[i]
+    down = accel[2] - params.body[B_GRAVITY]
+    for i in range(3):
+        t[T_FORCE + i] = dcm[0, i] * accel[0] + dcm[1, i] * accel[1] + dcm[2, i] * down
+    t[T_ALT] = home_alt - x[POS + 2]
+    if at_start:
+        t[T_RHO] = isa(home_alt - x[POS + 2])[2]
+        t[T_GROUND] = 1.0
+    else:
+        t[T_RHO] = out.diag[kernel.D_RHO]
+        t[T_GROUND] = 1.0 if out.diag[kernel.D_CONTACTS] > 0 else 0.0
+    for k in range(4):                  # battery voltage, current, state of charge, consumed mAh
+        t[T_VOLT + k] = out.prop[n + k]
+    for i in range(n):
+        t[T_ROTORS + i] = state.drive[i, 0]
+        t[T_ROTORS + n + i] = out.prop[n + 4 + i]
+    for k in range((x.shape[0] - RIGID_STATE_SIZE) // 2):
+        t[T_ROTORS + 2 * n + k] = x[RIGID_STATE_SIZE + 2 * k]
 
 
 class PlantOutputs(NamedTuple):
@@ -170,6 +212,7 @@ class Plant:
         was not warmed up."""
         commands = ActuatorCommands(np.zeros(self.n_rotors), np.zeros(self.n_servos), np.zeros(self.n_rotors))
         self.step(commands, 4000)
+        self.truth()                                     # fill_truth: compiled (or loaded) here too
         kernel.restore(self._buffer, self._layout)       # what a refused step runs (reset() follows)
         self.reset()
         self.warmed_up = True
@@ -294,38 +337,31 @@ class Plant:
         return self._thrusts.copy()
 
     def truth(self) -> Truth:
-        """The state after the last step, in arrays of its own (the plant never writes to them again).
-
-        Position, velocity, angular rate and the quaternion are views of one private copy of x (one
-        copy instead of four); the quaternion is normalised in place with np.linalg.norm's own
-        arithmetic (sqrt of x.dot(x)), and the specific force is the same matmul as ever, so every
-        value is bit for bit what the per-field copies gave."""
-        x, n = self.x, self.n_rotors
-        xc = x.copy()
-        q = x[QUAT:QUAT + 4]
-        quat = xc[QUAT:QUAT + 4]
-        np.divide(quat, math.sqrt(q.dot(q)), out=quat)
-        accel = self._accel.copy()
-        diag = self._diag.tolist()
-        voltage, current, soc, consumed = self._prop_out[n:n + 4].tolist()
+        """The state after the last step, in arrays of its own (the plant never writes to them again):
+        views of one new array that one compiled call (fill_truth) writes, instead of a dozen numpy
+        operations (10 us, and 45 us on the daemon's critical path with PX4 beside it, where every
+        numpy call runs out of cold caches)."""
+        n, m = self.n_rotors, self.n_servos
+        t = np.empty(T_ROTORS + 2 * n + m)
+        fill_truth(self._buffer, self._layout, self.wind_ned, self.home_altitude_m, self.time_us == 0, t)
+        rho, alt, on_ground, voltage, current, soc, consumed = t[T_RHO:T_ROTORS].tolist()
         return Truth.from_fields({
             "time_us": self.time_us,
-            "position_ned_m": xc[POS:POS + 3],
-            "velocity_ned_m_s": xc[VEL:VEL + 3],
-            "quaternion_wxyz": quat,
-            "angular_velocity_frd_rad_s": xc[RATE:RATE + 3],
-            "acceleration_ned_m_s2": accel,
-            "specific_force_frd_m_s2": self._dcm.T @ (accel - _GRAVITY_NED),
-            "rotor_speed_rad_s": self.drive_state[:, 0].copy(),
-            "servo_angle_rad": x[RIGID_STATE_SIZE::2].copy(),
-            "air_density_kg_m3": diag[kernel.D_RHO] if self.time_us else
-            float(kernel.isa(self.home_altitude_m - x[POS + 2])[2]),
-            "altitude_amsl_m": self.home_altitude_m - float(x[POS + 2]),
-            "wind_ned_m_s": self.wind_ned.copy(),
-            "on_ground": diag[kernel.D_CONTACTS] > 0 if self.time_us else True,
+            "position_ned_m": t[POS:POS + 3],
+            "velocity_ned_m_s": t[VEL:VEL + 3],
+            "quaternion_wxyz": t[QUAT:QUAT + 4],
+            "angular_velocity_frd_rad_s": t[RATE:RATE + 3],
+            "acceleration_ned_m_s2": t[T_ACCEL:T_ACCEL + 3],
+            "specific_force_frd_m_s2": t[T_FORCE:T_FORCE + 3],
+            "rotor_speed_rad_s": t[T_ROTORS:T_ROTORS + n],
+            "servo_angle_rad": t[T_ROTORS + 2 * n:],
+            "air_density_kg_m3": rho,
+            "altitude_amsl_m": alt,
+            "wind_ned_m_s": t[T_WIND:T_WIND + 3],
+            "on_ground": on_ground > 0.0,
             "battery_voltage_v": voltage,
             "battery_current_a": current,
             "battery_soc": soc,
             "battery_consumed_mah": consumed,
-            "motor_current_a": self._prop_out[n + 4:2 * n + 4].copy(),
+            "motor_current_a": t[T_ROTORS + n:T_ROTORS + 2 * n],
         })

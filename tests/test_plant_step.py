@@ -106,6 +106,43 @@ def test_truth_is_a_plain_frozen_record_of_its_own(tricopter):
         assert not any(np.shares_memory(mine, a) for a in arrays)
 
 
+@pytest.mark.parametrize("name, fidelity", [("tricopter", "switching"), ("tricopter", "averaged"),
+                                            ("quad_x", "first_order")])
+def test_truth_holds_the_doubles_of_its_numpy_definitions(name, fidelity):
+    """Plant.truth's compiled fill gives, bit for bit, what the numpy expressions of each field give:
+    x[6:10] / sqrt(q . q), R^T (a - g) with the step's DCM, the ISA density and 'on the ground' at t = 0,
+    over a flight with random commands and winds."""
+    from sitl import kernel
+    from sitl.atmosphere import STANDARD_GRAVITY_M_S2, isa
+    from sitl.rigid_body import RIGID_STATE_SIZE
+
+    rng = np.random.default_rng(5)
+    plant = Plant(load_airframe(resolve_airframe_path(name)), fidelity, home_altitude_m=488.0)
+    n = plant.n_rotors
+    for k in range(400):
+        truth, x = plant.truth(), plant.x
+        q = x[6:10]
+        expected = {
+            "time_us": plant.time_us, "position_ned_m": x[0:3], "velocity_ned_m_s": x[3:6],
+            "quaternion_wxyz": q / math.sqrt(q.dot(q)), "angular_velocity_frd_rad_s": x[10:13],
+            "acceleration_ned_m_s2": plant._accel,
+            "specific_force_frd_m_s2": plant._dcm.T @ (plant._accel - [0.0, 0.0, STANDARD_GRAVITY_M_S2]),
+            "rotor_speed_rad_s": plant.drive_state[:, 0], "servo_angle_rad": x[RIGID_STATE_SIZE::2],
+            "air_density_kg_m3": plant._diag[kernel.D_RHO] if k else isa(488.0 - x[2])[2],
+            "altitude_amsl_m": 488.0 - x[2], "wind_ned_m_s": plant.wind_ned,
+            "on_ground": bool(plant._diag[kernel.D_CONTACTS] > 0) if k else True,
+            "battery_voltage_v": plant._prop_out[n], "battery_current_a": plant._prop_out[n + 1],
+            "battery_soc": plant._prop_out[n + 2], "battery_consumed_mah": plant._prop_out[n + 3],
+            "motor_current_a": plant._prop_out[n + 4:2 * n + 4]}
+        for field, value in expected.items():
+            assert np.array_equal(getattr(truth, field), value), (k, field)
+        if k % 100 == 0:
+            plant.set_wind(rng.normal(0.0, 3.0, 3))
+        plant.step(ActuatorCommands(np.clip(0.65 + 0.1 * rng.normal(size=n), 0, 1),
+                                    0.1 * rng.normal(size=plant.n_servos)), 4000)
+    assert not truth.on_ground and plant.truth().position_ned_m[2] < -0.5      # it flew
+
+
 def test_a_refused_step_restores_the_outputs_and_the_load_and_keeps_every_array():
     """The kernel saves the state and the outputs and puts them back itself; Plant's arrays are views
     of the kernel's buffer that stay the same objects (other code holds them)."""
