@@ -12,7 +12,8 @@ due scenario events are applied, the wind for the next step is computed and hand
 scenario event, the poll for parameters set over MAVLink every PARAM_POLL_US), and the daemon loop
 calls in only from then on (and after a reset), so the streams and the log hold exactly what they
 held when this ran every step. Gusts or turbulence change the wind every step: then it runs every
-step; a steady wind changes only with a parameter.
+step; a steady wind changes only with a parameter, so it is computed and set again only on a call
+that applied one (or a scenario event, or after a reset).
 """
 from __future__ import annotations
 
@@ -176,18 +177,23 @@ class Monitoring:
             self._event(t, name, value, "MAVLink PARAM_SET")
         for text in problems:
             self.log(f"refused: {text}")
+        changed = bool(applied)
         if self.scenario is not None:
             for e in self.scenario.due(t):
                 self._event(t, e.name, e.value, e.where)
+                changed = True
         if self._last_us is None or t <= self._last_us:      # first step, or the plant was reset
             if self._last_us is not None:
                 self.wind.reset()
                 self._event(t, "PLANT_RESET", 1.0, "the autopilot restarted; sim time starts again")
             dt_s = 0.0
+            changed = True
         else:
             dt_s = (t - self._last_us) * 1e-6
         self._last_us = t
-        self.plant.set_wind(self.wind.step(t, dt_s, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
+        s = self.wind.settings
+        if changed or s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:   # a steady wind stays as set
+            self.plant.set_wind(self.wind.step(t, dt_s, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
         self.monitor.publish(truth)
         if self.truth_log:
             self.truth_log.record(truth)
