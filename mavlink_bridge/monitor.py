@@ -234,7 +234,7 @@ class MonitorLink:
         self.sysid = sysid
         self.faults = faults                  # plant.faults (motor_failed -> ESC_INFO), optional
         self.energy_j = energy_j              # callable: energy drawn from the battery (J), optional
-        self.tlog = tlog                      # callable(frame bytes, sim time us), optional
+        self.tlog = tlog                      # callable(frames, sim time us), optional
         self.stats = MonitorStats()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self.key = key
@@ -291,9 +291,7 @@ class MonitorLink:
     def _emit(self, frames, to=None) -> None:
         """Frames into the .tlog and out (under _send_lock: the sequence numbers are the receiver thread's too)."""
         if self.tlog is not None:
-            sim_us = self._sim_us()
-            for frame in frames:
-                self.tlog(frame, sim_us)
+            self.tlog(frames, self._sim_us())
         for addr in ([to] if to is not None else self.peers + self.targets):
             for frame in frames:
                 try:
@@ -306,27 +304,34 @@ class MonitorLink:
         self._send(self.mav.statustext_encode(severity, text[:50].encode()), to)
 
     def publish(self, truth: Truth) -> None:
-        """The state after a step: send every stream that is due in sim time (daemon thread)."""
+        """The state after a step: send every stream that is due in sim time (daemon thread), packed
+        and written to the .tlog together."""
         t = truth.time_us
         if t < self._last_sim_us:             # the plant was reset: streams start over
             for s in self.streams.values():
                 s.next_us = 0
         self._truth = truth
         self._last_sim_us = t
+        due_names = []
         for name, s in self.streams.items():
             due = s.interval_us > 0 and t >= s.next_us
-            if due or name in self._once:
+            if due or self._once and name in self._once:
                 self._once.discard(name)
-                self._send_stream(name, truth)
+                due_names.append(name)
                 if due:
                     s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
+        if due_names:
+            self._send_streams(due_names, truth)
 
-    def _send_stream(self, name: str, tr: Truth | None) -> None:
+    def _send_streams(self, names, tr: Truth | None) -> None:
         if self.tlog is None and not self.peers and not self.targets:
             return                             # nobody to tell: skip the packing
         with self._send_lock:
-            self._emit(self._stream_frames[name](tr))
-        if name == "HEARTBEAT":
+            frames = []
+            for name in names:
+                frames += self._stream_frames[name](tr)
+            self._emit(frames)
+        if "HEARTBEAT" in names:
             self._last_heartbeat_wall = time.monotonic()
 
     # One method a stream: its frames, packed by FrameWriter from the values in wire order (the
@@ -459,7 +464,7 @@ class MonitorLink:
                     continue
                 self._datagram(data, addr)
             if time.monotonic() - self._last_heartbeat_wall > 1.0:
-                self._send_stream("HEARTBEAT", self._truth)
+                self._send_streams(("HEARTBEAT",), self._truth)
 
     def _datagram(self, data: bytes, addr) -> None:
         parser = _SigningParser(None)
@@ -486,7 +491,7 @@ class MonitorLink:
                 del self.peers[:-MAX_PEERS]
             if self.tlog is not None:
                 with self._send_lock:
-                    self.tlog(m.get_msgbuf(), self._sim_us())
+                    self.tlog((m.get_msgbuf(),), self._sim_us())
             try:
                 self._handle(m, addr)
             except Exception:                  # a message we cannot act on must not end the receiver

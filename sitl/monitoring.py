@@ -149,7 +149,7 @@ class Monitoring:
             self.monitor = monitor.MonitorLink(
                 plant.airframe, home=home, params=self.table, port=port, host=host, sysid=sysid, rates=rates,
                 targets=targets, faults=plant.faults, energy_j=lambda: float(plant.battery_state[S_ENERGY]),
-                tlog=self.truth_log.write_frame if self.truth_log else None, key=key,
+                tlog=self.truth_log.write_frames if self.truth_log else None, key=key,
                 link_refusals=getattr(link, "refusals", None), log=log)
         except OSError:
             if self.truth_log:

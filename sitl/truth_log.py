@@ -109,11 +109,13 @@ class TruthLog:
     def csv_path(self) -> Path:
         return self.dir / CSV_NAME
 
-    def write_frame(self, frame: bytes, sim_us: int) -> None:
-        """One MAVLink frame into the .tlog (the monitoring link calls this for every frame)."""
+    def write_frames(self, frames, sim_us: int) -> None:
+        """MAVLink frames sent or received at one sim time into the .tlog, each behind its time stamp
+        (the monitoring link calls this with the frames of each of its calls: one write for them all)."""
         if self.closed or self.stopped:
             return
-        data = struct.pack(">Q", self.start_epoch_us + int(sim_us)) + bytes(frame)
+        stamp = struct.pack(">Q", self.start_epoch_us + int(sim_us))
+        data = stamp + stamp.join(frames)
         if self._room_for(len(data), sim_us):
             try:
                 self._tlog.write(data)

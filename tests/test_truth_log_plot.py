@@ -205,7 +205,7 @@ def test_a_full_disk_stops_the_log_with_one_warning_and_the_vehicle_flies_on(tmp
     for _ in range(500):
         plant.step(idle, 4000)
         t = plant.truth()
-        log.write_frame(b"\xfd" + bytes(40), t.time_us)
+        log.write_frames([b"\xfd" + bytes(40)], t.time_us)
         log.record(t)
     log.close()
     assert len(said) == 1 and "No space left on device" in said[0] and "the vehicle flies on" in said[0], said
