@@ -86,26 +86,38 @@ class Pacer:
 
 
 NO_LIMIT = 2 ** 62          # of steps or sim time, for a link's exchange
+MONITORING_SAMPLE = 4       # on_step calls timed: one in this many (a thread_time read is 1.6 us)
 
 
 @dataclass
 class LoopStats:
     """What run_loop counts. ``plant_s`` is the time in the plant's step (wall clock: perf_counter, it
     never blocks; for steps a link made in compiled code, the link's ``exchange_compiled_s``: the
-    thread's CPU in its plant step, decode and reply), ``monitoring_s`` in ``on_step`` (wall clock);
-    ``link_s`` is the rest of the loop's ``clock`` since it started, read at the start, the end and
-    when asked: a per-step read of time.thread_time costs 1.6 us on this VM, a twentieth of the step
-    the daemon aims at."""
+    thread's CPU in its plant step, decode and reply), ``monitoring_s`` in ``on_step`` on the loop's
+    ``clock``, read around one call in MONITORING_SAMPLE and scaled by the calls (the wall clock
+    counted the time the thread was preempted, on a machine the autopilot keeps busy); ``link_s``
+    is the rest of the loop's ``clock`` since it started, read at the start, the end and when asked:
+    a per-step read of time.thread_time costs 1.6 us on this VM, a twentieth of the step the daemon
+    aims at."""
 
     steps: int = 0
     resets: int = 0
     wall_s: float = 0.0
     plant_s: float = 0.0
-    monitoring_s: float = 0.0
+    monitoring_calls: int = 0
+    monitoring_sampled: int = 0
+    monitoring_sampled_s: float = 0.0
     sim_us: int = 0
     clock: object = field(default=time.perf_counter, repr=False, compare=False)
     clock_start: float | None = field(default=None, repr=False, compare=False)
     clock_end: float | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def monitoring_s(self) -> float:
+        """The clock time in on_step, estimated from the sampled calls."""
+        if not self.monitoring_sampled:
+            return 0.0
+        return self.monitoring_sampled_s * self.monitoring_calls / self.monitoring_sampled
 
     @property
     def link_s(self) -> float:
@@ -174,9 +186,14 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
         stats.steps += 1
         sim_us = stats.sim_us = plant.time_us
         if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us):
-            t0 = wall()
-            on_step(plant.truth() if truth is None else truth)
-            stats.monitoring_s += wall() - t0
+            stats.monitoring_calls += 1
+            if stats.monitoring_calls % MONITORING_SAMPLE == 1:
+                t0 = clock()
+                on_step(plant.truth() if truth is None else truth)
+                stats.monitoring_sampled_s += clock() - t0
+                stats.monitoring_sampled += 1
+            else:
+                on_step(plant.truth() if truth is None else truth)
         if not paces_itself:
             pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
     stats.clock_end = clock()

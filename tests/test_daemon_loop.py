@@ -135,3 +135,35 @@ def test_the_link_sends_what_the_plant_truth_holds(airframe_name):
     assert last["position"] == pytest.approx(list(truths[-1].position_ned_m), abs=1e-9)
     assert last["imu"]["accel_body"] == pytest.approx(list(truths[-1].specific_force_frd_m_s2), abs=1e-9)
     assert last["battery"]["voltage"] == pytest.approx(truths[-1].battery_voltage_v, abs=1e-9)
+
+
+def test_the_monitoring_share_counts_cpu_time_not_a_preempted_wait():
+    """LoopStats.monitoring_s: on_step timed on the loop's clock (the thread's CPU for `sitl run`) in
+    one call of MONITORING_SAMPLE and scaled to all calls. An on_step that burns 2 ms of CPU and then
+    sleeps 2 ms counts about 2 ms a call, and the link's share does not go negative or swallow it."""
+    import time
+
+    from sitl.daemon import MONITORING_SAMPLE
+
+    airframe = load_airframe(resolve_airframe_path("quad_x"))
+    plant = Plant(airframe)
+    plant.warm_up()
+    link = ArduPilotJsonLink(airframe, port=0, log=lambda s: None)
+    replies: list = []
+    steps = 60
+    partner = arducopter(link.address[1], replies, steps)
+
+    def on_step(truth):
+        end = time.thread_time() + 0.002
+        while time.thread_time() < end:
+            pass
+        time.sleep(0.002)
+
+    try:
+        stats = run_loop(plant, link, Pacer(None), max_steps=steps, on_step=on_step, clock=time.thread_time)
+        partner.join(10)
+    finally:
+        link.close()
+    assert stats.monitoring_calls == steps and stats.monitoring_sampled == -(-steps // MONITORING_SAMPLE)
+    assert 0.0019 * steps < stats.monitoring_s < 0.0030 * steps
+    assert 0.0 < stats.link_s < 0.001 * steps
