@@ -262,7 +262,7 @@ class MonitorLink:
         self._truth: Truth | None = None
         self._last_sim_us = -1
         self._last_heartbeat_wall = 0.0
-        self._send_lock = threading.Lock()
+        self._send_lock = threading.RLock()      # reentrant: SYS_STATUS may send a STATUSTEXT while packed
         self.peers: list[tuple[str, int]] = []
         self.targets = [tuple(t) for t in targets]
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
