@@ -71,8 +71,6 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -83,7 +81,8 @@ from mavlink_bridge.esc_messages import (ESC_CONNECTION_TYPE_PPM, ESC_FAILURE_GE
 from mavlink_bridge.frame_writer import FrameWriter  # noqa: E402
 from sitl.sensors import Home, MapProjection  # noqa: E402
 from sitl.sim_params import ParamError, ParamTable  # noqa: E402
-from sitl.types import Truth  # noqa: E402
+from sitl.readout import (R_ALT, R_CURR, R_GROUND, R_MAH, R_POS, R_QUAT, R_RATE, R_ROTORS, R_SOC,  # noqa: E402
+                          R_VOLT, R_WIND, ReadoutLayout, readout_layout)
 
 MONITOR_BASE_PORT = 15600
 SYSID_BASE = 200
@@ -221,7 +220,7 @@ class MonitorLink:
 
     def __init__(self, airframe, *, home: Home | None = None, params: ParamTable | None = None, port: int = 0,
                  host: str = "127.0.0.1", sysid: int = SYSID_BASE, rates: dict[str, float] | None = None,
-                 targets=(), faults=None, energy_j=None, tlog=None, key: bytes | None = None,
+                 targets=(), faults=None, readout: ReadoutLayout | None = None, tlog=None, key: bytes | None = None,
                  link_refusals=None, log=None):
         check_identity(sysid, port)
         if key is not None and len(key) != 32:
@@ -233,7 +232,8 @@ class MonitorLink:
         self.params = params or ParamTable()
         self.sysid = sysid
         self.faults = faults                  # plant.faults (motor_failed -> ESC_INFO), optional
-        self.energy_j = energy_j              # callable: energy drawn from the battery (J), optional
+        # where publish finds each value in the plant's readout (sitl.readout)
+        self.readout = readout or readout_layout(self.n_rotors, len(airframe.servos), airframe.fidelity)
         self.tlog = tlog                      # callable(frames, sim time us), optional
         self.stats = MonitorStats()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
@@ -259,7 +259,7 @@ class MonitorLink:
         self._frame = FrameWriter(self.mav).frame
         self._stream_frames = {name: getattr(self, "_frames_" + name.lower()) for name in DEFAULT_RATES_HZ}
         self._esc_counter = 0
-        self._truth: Truth | None = None
+        self._last: tuple = (0, None)          # the last published (sim time us, readout)
         self._last_sim_us = -1
         self._last_heartbeat_wall = 0.0
         self._send_lock = threading.RLock()      # reentrant: SYS_STATUS may send a STATUSTEXT while packed
@@ -279,7 +279,7 @@ class MonitorLink:
 
     # -- sending ---------------------------------------------------------------------------------
     def _sim_us(self) -> int:
-        return self._truth.time_us if self._truth is not None else 0
+        return self._last[0]
 
     def _send(self, msg, to=None) -> None:
         """A pymavlink message (the replies, STATUSTEXT) to ``to``, or to every peer and target."""
@@ -303,14 +303,14 @@ class MonitorLink:
     def _statustext(self, severity: int, text: str, to=None) -> None:
         self._send(self.mav.statustext_encode(severity, text[:50].encode()), to)
 
-    def publish(self, truth: Truth) -> None:
-        """The state after a step: send every stream that is due in sim time (daemon thread), packed
-        and written to the .tlog together."""
-        t = truth.time_us
+    def publish(self, time_us: int, values) -> None:
+        """The state after a step (the plant's readout, sitl.readout; daemon thread): send every
+        stream that is due in sim time, packed and written to the .tlog together."""
+        t = time_us
         if t < self._last_sim_us:             # the plant was reset: streams start over
             for s in self.streams.values():
                 s.next_us = 0
-        self._truth = truth
+        self._last = (t, values)
         self._last_sim_us = t
         due_names = []
         for name, s in self.streams.items():
@@ -321,34 +321,35 @@ class MonitorLink:
                 if due:
                     s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
         if due_names:
-            self._send_streams(due_names, truth)
+            self._send_streams(due_names, t, values)
 
-    def _send_streams(self, names, tr: Truth | None) -> None:
+    def _send_streams(self, names, t: int, v) -> None:
         if self.tlog is None and not self.peers and not self.targets:
             return                             # nobody to tell: skip the packing
         with self._send_lock:
             frames = []
             for name in names:
-                frames += self._stream_frames[name](tr)
+                frames += self._stream_frames[name](t, v)
             self._emit(frames)
         if "HEARTBEAT" in names:
             self._last_heartbeat_wall = time.monotonic()
 
-    # One method a stream: its frames, packed by FrameWriter from the values in wire order (the
-    # field order of the message's unpacker: by type size, extensions last; frame_writer.py).
-    def _frames_heartbeat(self, tr: Truth | None):
-        state = mavlink.MAV_STATE_STANDBY if tr is None or tr.on_ground else mavlink.MAV_STATE_ACTIVE
+    # One method a stream: its frames from the sim time t (us) and the readout v (the R_* offsets of
+    # sitl.readout and self.readout), packed by FrameWriter from the values in wire order (the field
+    # order of the message's unpacker: by type size, extensions last; frame_writer.py).
+    def _frames_heartbeat(self, t: int, v):
+        state = mavlink.MAV_STATE_STANDBY if v is None or v[R_GROUND] > 0.0 else mavlink.MAV_STATE_ACTIVE
         # custom_mode, type, autopilot, base_mode, system_status, mavlink_version
         return (self._frame(_HEARTBEAT, 0, self.mav_type, mavlink.MAV_AUTOPILOT_GENERIC, 0, state, 3),)
 
-    def _frames_sys_status(self, tr: Truth):
+    def _frames_sys_status(self, t: int, v):
         # sensors present, enabled, health, load, voltage, current, drop rate, errors_comm, errors 1-4,
         # battery remaining (then the extended sensor fields, zero)
         return (self._frame(
-            _SYS_STATUS, 0, 0, 0, 0, _scaled_int(tr.battery_voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX),
-            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1), 0, min(self.stats.malformed, UINT16_MAX),
+            _SYS_STATUS, 0, 0, 0, 0, _scaled_int(v[R_VOLT], 1000, 0, UINT16_MAX - 1, UINT16_MAX),
+            _scaled_int(v[R_CURR], 100, -32768, 32767, -1), 0, min(self.stats.malformed, UINT16_MAX),
             min(sum(self._report_link_refusals().values()), UINT16_MAX),
-            min(sum(self.stats.refused.values()), UINT16_MAX), 0, 0, _scaled_int(tr.battery_soc, 100, 0, 100, -1),
+            min(sum(self.stats.refused.values()), UINT16_MAX), 0, 0, _scaled_int(v[R_SOC], 100, 0, 100, -1),
             0, 0, 0),)
 
     def _report_link_refusals(self) -> dict:
@@ -361,34 +362,31 @@ class MonitorLink:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"link refused {format_refusals(refusals)}")
         return refusals
 
-    def _frames_attitude(self, tr: Truth):
-        roll, pitch, yaw = tr.euler_rad
-        p, q, r = tr.angular_velocity_frd_rad_s.tolist()
-        return (self._frame(_ATTITUDE, tr.time_us // 1000 & 0xFFFFFFFF, roll, pitch, yaw, p, q, r),)
+    def _frames_attitude(self, t: int, v):
+        e = self.readout.euler_rad
+        return (self._frame(_ATTITUDE, t // 1000 & 0xFFFFFFFF, v[e], v[e + 1], v[e + 2], *v[R_RATE:R_RATE + 3]),)
 
-    def _frames_attitude_quaternion(self, tr: Truth):
+    def _frames_attitude_quaternion(self, t: int, v):
         # time, q1..q4, rates, repr_offset_q (zero: none)
-        return (self._frame(_ATTITUDE_QUATERNION, tr.time_us // 1000 & 0xFFFFFFFF, *tr.quaternion_wxyz.tolist(),
-                            *tr.angular_velocity_frd_rad_s.tolist(), 0.0, 0.0, 0.0, 0.0),)
+        return (self._frame(_ATTITUDE_QUATERNION, t // 1000 & 0xFFFFFFFF, *v[R_QUAT:R_QUAT + 4],
+                            *v[R_RATE:R_RATE + 3], 0.0, 0.0, 0.0, 0.0),)
 
-    def _frames_local_position_ned(self, tr: Truth):
-        return (self._frame(_LOCAL_POSITION_NED, tr.time_us // 1000 & 0xFFFFFFFF, *tr.position_ned_m.tolist(),
-                            *tr.velocity_ned_m_s.tolist()),)
+    def _frames_local_position_ned(self, t: int, v):
+        return (self._frame(_LOCAL_POSITION_NED, t // 1000 & 0xFFFFFFFF, *v[R_POS:R_POS + 6]),)
 
-    def _frames_global_position_int(self, tr: Truth):
-        north, east, down = tr.position_ned_m.tolist()
+    def _frames_global_position_int(self, t: int, v):
+        north, east, down, vn, ve, vd = v[R_POS:R_POS + 6]
         lat, lon = self.projection.reproject(north, east)
-        yaw = tr.euler_rad[2]
-        vn, ve, vd = tr.velocity_ned_m_s.tolist()
+        yaw = v[self.readout.euler_rad + 2]
         return (self._frame(
-            _GLOBAL_POSITION_INT, tr.time_us // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
-            _scaled_int(tr.altitude_amsl_m, 1000, -2 ** 31, 2 ** 31 - 1, 0),
+            _GLOBAL_POSITION_INT, t // 1000 & 0xFFFFFFFF, round(lat * 1e7), round(lon * 1e7),
+            _scaled_int(v[R_ALT], 1000, -2 ** 31, 2 ** 31 - 1, 0),
             _scaled_int(-down, 1000, -2 ** 31, 2 ** 31 - 1, 0), _scaled_int(vn, 100, -32768, 32767, 0),
             _scaled_int(ve, 100, -32768, 32767, 0), _scaled_int(vd, 100, -32768, 32767, 0),
             round(math.degrees(yaw) * 100) % 36000),)
 
-    def _frames_battery_status(self, tr: Truth):
-        mv = _scaled_int(tr.battery_voltage_v, 1000, 0, 2 * (UINT16_MAX - 1), UINT16_MAX)
+    def _frames_battery_status(self, t: int, v):
+        mv = _scaled_int(v[R_VOLT], 1000, 0, 2 * (UINT16_MAX - 1), UINT16_MAX)
         cells = [UINT16_MAX] * 10
         if mv == UINT16_MAX:
             pass
@@ -396,35 +394,35 @@ class MonitorLink:
             cells[0], cells[1] = UINT16_MAX - 1, mv - (UINT16_MAX - 1)
         else:
             cells[0] = mv
-        soc = tr.battery_soc
+        soc = v[R_SOC]
         state = (mavlink.MAV_BATTERY_CHARGE_STATE_UNDEFINED if not math.isfinite(soc) else
                  mavlink.MAV_BATTERY_CHARGE_STATE_OK if soc > 0.2 else mavlink.MAV_BATTERY_CHARGE_STATE_LOW
                  if soc > 0.1 else mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL if soc > 0.05
                  else mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY)
-        energy = self.energy_j() if self.energy_j is not None else math.nan
         # consumed mAh, consumed energy (hJ), temperature, cells, current, id, function, type, remaining %,
         # time remaining, charge state, (extension) cells 11-14, mode, faults
         return (self._frame(
-            _BATTERY_STATUS, _scaled_int(tr.battery_consumed_mah, 1, -2 ** 31, 2 ** 31 - 1, -1),
-            _scaled_int(energy, 0.01, -2 ** 31, 2 ** 31 - 1, -1), INT16_MAX, *cells,
-            _scaled_int(tr.battery_current_a, 100, -32768, 32767, -1), 0, mavlink.MAV_BATTERY_FUNCTION_ALL,
+            _BATTERY_STATUS, _scaled_int(v[R_MAH], 1, -2 ** 31, 2 ** 31 - 1, -1),
+            _scaled_int(v[self.readout.energy_j], 0.01, -2 ** 31, 2 ** 31 - 1, -1), INT16_MAX, *cells,
+            _scaled_int(v[R_CURR], 100, -32768, 32767, -1), 0, mavlink.MAV_BATTERY_FUNCTION_ALL,
             mavlink.MAV_BATTERY_TYPE_LIPO, _scaled_int(soc, 100, 0, 100, -1), 0, state, 0, 0, 0, 0, 0, 0),)
 
-    def _frames_esc_status(self, tr: Truth):
-        rpm = (tr.rotor_speed_rad_s * (60.0 / (2.0 * math.pi))).tolist()
-        v = tr.battery_voltage_v if math.isfinite(tr.battery_voltage_v) else 0.0
-        current = [c if math.isfinite(c) else 0.0 for c in tr.motor_current_a.tolist()]
+    def _frames_esc_status(self, t: int, v):
+        lay = self.readout
+        volt = v[R_VOLT] if math.isfinite(v[R_VOLT]) else 0.0
         frames = []
         for first in range(0, self.n_rotors, 4):          # four ESCs a message, the last one padded
             idx = range(first, min(first + 4, self.n_rotors))
             pad = [0] * (4 - len(idx))
+            current = [v[R_ROTORS + i * lay.per_rotor + 2] for i in idx]
             # time, rpm[4], voltage[4], current[4], index
-            frames.append(self._frame(_ESC_STATUS, tr.time_us, *[round(rpm[i]) for i in idx], *pad,
-                                      *[v] * len(idx), *pad, *[current[i] for i in idx], *pad, first))
+            frames.append(self._frame(_ESC_STATUS, t, *[round(v[lay.esc_rpm + i]) for i in idx], *pad,
+                                      *[volt] * len(idx), *pad, *[c if math.isfinite(c) else 0.0 for c in current],
+                                      *pad, first))
         return frames
 
-    def _frames_esc_info(self, tr: Truth):
-        failed = np.asarray(self.faults.motor_failed, bool) if self.faults is not None else np.zeros(self.n_rotors, bool)
+    def _frames_esc_info(self, t: int, v):
+        failed = self.faults.motor_failed.tolist() if self.faults is not None else [False] * self.n_rotors
         frames = []
         for first in range(0, self.n_rotors, 4):
             idx = range(first, min(first + 4, self.n_rotors))
@@ -432,21 +430,21 @@ class MonitorLink:
             online = sum(1 << k for k, i in enumerate(idx) if not failed[i])
             self._esc_counter = (self._esc_counter + 1) % (UINT16_MAX + 1)
             # time, error counts[4], counter, failure flags[4], temperatures[4], index, count, connection, online
-            frames.append(self._frame(_ESC_INFO, tr.time_us, 0, 0, 0, 0, self._esc_counter,
+            frames.append(self._frame(_ESC_INFO, t, 0, 0, 0, 0, self._esc_counter,
                                       *[ESC_FAILURE_GENERIC if failed[i] else 0 for i in idx], *pad,
                                       *[INT16_MAX] * 4, first, self.n_rotors, ESC_CONNECTION_TYPE_PPM, online))
         return frames
 
-    def _frames_named_value_float(self, tr: Truth):
-        t = tr.time_us // 1000 & 0xFFFFFFFF
+    def _frames_named_value_float(self, t: int, v):
+        at = self.readout.servo_rad
         # time, value, name
-        return [self._frame(_NAMED_VALUE_FLOAT, t, math.degrees(angle), f"SRV{k + 1}_DEG".encode())
-                for k, angle in enumerate(tr.servo_angle_rad.tolist())]
+        return [self._frame(_NAMED_VALUE_FLOAT, t // 1000 & 0xFFFFFFFF, math.degrees(v[at + k]),
+                            f"SRV{k + 1}_DEG".encode()) for k in range(self.readout.n_servos)]
 
-    def _frames_wind_cov(self, tr: Truth):
-        wn, we, wd = tr.wind_ned_m_s.tolist()
+    def _frames_wind_cov(self, t: int, v):
+        wn, we, wd = v[R_WIND:R_WIND + 3]
         # time, wind NED, variances (0: unknown), altitude, accuracies (0: unknown)
-        return (self._frame(_WIND_COV, tr.time_us, wn, we, wd, 0.0, 0.0, tr.altitude_amsl_m, 0.0, 0.0),)
+        return (self._frame(_WIND_COV, t, wn, we, wd, 0.0, 0.0, v[R_ALT], 0.0, 0.0),)
 
     # -- receiving -------------------------------------------------------------------------------
     def _receive_loop(self) -> None:
@@ -464,7 +462,7 @@ class MonitorLink:
                     continue
                 self._datagram(data, addr)
             if time.monotonic() - self._last_heartbeat_wall > 1.0:
-                self._send_streams(("HEARTBEAT",), self._truth)
+                self._send_streams(("HEARTBEAT",), *self._last)
 
     def _datagram(self, data: bytes, addr) -> None:
         parser = _SigningParser(None)

@@ -139,8 +139,9 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     The per-step path builds no Python object it does not need: a link with ``publish_plant``
     (PX4, ArduPilot) sends straight from the plant's arrays (Plant.outputs) instead of a Truth, and an ``on_step`` with a
     ``next_due_us`` attribute (sitl.monitoring.Monitoring: the sim time of its next stream, log row,
-    scenario event or parameter poll) is called, with a Truth, only from that time on and on the step
-    after a reset; any other ``on_step`` every step."""
+    scenario event or parameter poll) is called only from that time on and on the step after a reset,
+    with the step's Truth if the loop built one, else None (it reads the plant itself); any other
+    ``on_step`` every step, with a Truth."""
     if not plant.warmed_up:
         raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
     stats = LoopStats() if stats is None else stats
@@ -187,13 +188,15 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
         sim_us = stats.sim_us = plant.time_us
         if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us):
             stats.monitoring_calls += 1
+            if truth is None and not gated:
+                truth = plant.truth()
             if stats.monitoring_calls % MONITORING_SAMPLE == 1:
                 t0 = clock()
-                on_step(plant.truth() if truth is None else truth)
+                on_step(truth)
                 stats.monitoring_sampled_s += clock() - t0
                 stats.monitoring_sampled += 1
             else:
-                on_step(plant.truth() if truth is None else truth)
+                on_step(truth)
         if not paces_itself:
             pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
     stats.clock_end = clock()
@@ -279,6 +282,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
     from sitl.plant import Plant
+    from sitl.readout import Readout
     from sitl.sensors import Home, SensorConfig
 
     try:
@@ -293,6 +297,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
                 compile_codec(airframe)          # while the second core compiles the propulsion
             ahead.wait("propulsion")
             plant.warm_up()
+            Readout(plant).take()           # the monitoring's readout compiles while the second core does the link
             ahead.wait("link")
         kw = {"home": home, "battery_port": args.px4_battery_port,
               "sensor_config": SensorConfig(seed=args.sensor_seed),
@@ -359,6 +364,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
     from mavlink_bridge.px4 import Px4Link, compile_codec
     from sitl.plant import Plant
+    from sitl.readout import Readout
     from sitl.sensors import Home
 
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
@@ -371,6 +377,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
             compile_codec(airframe)              # while the second core compiles the propulsion
         ahead.wait("propulsion")
         plant.warm_up()
+        if monitoring_args is not None:
+            Readout(plant).take()           # the monitoring's readout compiles while the second core does the link
         ahead.wait("link")
     link = Px4Link(airframe, port=port, home=home, log=log, plant=plant)
     monitoring = None

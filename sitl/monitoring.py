@@ -23,7 +23,7 @@ import os
 import socket
 
 from . import options
-from .battery import S_ENERGY
+from .readout import Readout
 from .scenario import ScenarioPlayer, load_scenario
 from .sim_params import build_table, parse_assignment
 from .truth_log import DEFAULT_MAX_MB, TruthLog, make_log_dir
@@ -132,6 +132,8 @@ class Monitoring:
         self.plant = plant
         self.log = log
         self.wind = Wind()
+        self.readout = Readout(plant)
+        self.readout.take()                   # compiled (or loaded from the cache) now, not in the first step
         self.table = build_table(plant, self.wind, link)
         assignments = [parse_assignment(a) if isinstance(a, str) else a for a in params]
         for name, value in assignments:
@@ -148,7 +150,7 @@ class Monitoring:
         try:
             self.monitor = monitor.MonitorLink(
                 plant.airframe, home=home, params=self.table, port=port, host=host, sysid=sysid, rates=rates,
-                targets=targets, faults=plant.faults, energy_j=lambda: float(plant.battery_state[S_ENERGY]),
+                targets=targets, faults=plant.faults, readout=self.readout.layout,
                 tlog=self.truth_log.write_frames if self.truth_log else None, key=key,
                 link_refusals=getattr(link, "refusals", None), log=log)
         except OSError:
@@ -170,8 +172,11 @@ class Monitoring:
         if self.truth_log:
             self.truth_log.event(time_us, name, value, source)
 
-    def __call__(self, truth) -> None:
-        t = truth.time_us
+    def __call__(self, truth=None) -> None:
+        """After a step: truth is the plant's Truth now if the caller has one, or None. Nothing of it
+        is read but for the wind, and only when that changes: the streams and the log read the
+        plant's readout (sitl/readout.py), one compiled call instead of a Truth taken apart."""
+        t = self.plant.time_us
         applied, problems = self.table.apply_pending()
         for name, value in applied:
             self._event(t, name, value, "MAVLink PARAM_SET")
@@ -193,10 +198,12 @@ class Monitoring:
         self._last_us = t
         s = self.wind.settings
         if changed or s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:   # a steady wind stays as set
+            truth = self.plant.truth() if truth is None else truth
             self.plant.set_wind(self.wind.step(t, dt_s, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
-        self.monitor.publish(truth)
+        values = self.readout.take()
+        self.monitor.publish(t, values)
         if self.truth_log:
-            self.truth_log.record(truth)
+            self.truth_log.record(t, values)
         self.next_due_us = self._next_due_us(t)
 
     def _next_due_us(self, t: int) -> int:

@@ -30,8 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from . import propulsion
-from .types import Truth
 
 TLOG_NAME, CSV_NAME, RUN_NAME = "monitor.tlog", "truth.csv", "run.json"
 DEFAULT_MAX_MB = 1024.0                 # about 8.7 hours of sim time at the default rates
@@ -95,8 +93,7 @@ class TruthLog:
         # a row: the time to the microsecond, every value to 7 significant digits (one format, one
         # call: formatting value by value was most of a monitoring call's time)
         self._row_format = ",".join(["%.6f"] + ["%.7g"] * (len(columns) - 1)) + "\r\n"
-        per_rotor = {"switching": 6, "averaged": 4}.get(plant.fidelity, 3)
-        self._rotor_columns = np.zeros((len(plant.airframe.rotors), per_rotor))
+        self._n_values = len(columns) - 1
         self._next_us = 0
         self._last_us = -1
         self.closed = False
@@ -153,9 +150,10 @@ class TruthLog:
         """The sim time of the next CSV row (``record`` writes none before it)."""
         return self._next_us
 
-    def record(self, truth: Truth) -> None:
-        """A CSV row if one is due at this sim time (rows restart after a plant reset)."""
-        t = truth.time_us
+    def record(self, time_us: int, values) -> None:
+        """A CSV row if one is due at this sim time (rows restart after a plant reset); values: the
+        plant's readout (sitl.readout), whose head is the row after time_s."""
+        t = time_us
         if t < self._last_us:
             self._next_us = 0
         self._last_us = t
@@ -165,23 +163,7 @@ class TruthLog:
         # on the steps the daemon calls in anyway (a row half an interval off the streams' grid
         # doubled the monitoring calls, on the step's critical path)
         self._next_us = (t // self.interval_us + 1) * self.interval_us if self.interval_us else t
-        roll, pitch, yaw = truth.euler_rad
-        rotors = self._rotor_columns            # per rotor: rpm, thrust, DC current, then phase or line currents
-        np.multiply(truth.rotor_speed_rad_s, 60.0 / (2.0 * math.pi), out=rotors[:, 0])
-        rotors[:, 1] = self.plant.thrusts_n
-        rotors[:, 2] = truth.motor_current_a
-        if self.fidelity == "switching":
-            rotors[:, 3:] = self.plant.drive_state[:, propulsion.IA:propulsion.IC + 1]
-        elif self.fidelity == "averaged":
-            rotors[:, 3] = self.plant.drive_state[:, propulsion.IA]
-        values = (t * 1e-6, *truth.position_ned_m.tolist(), *truth.velocity_ned_m_s.tolist(),
-                  *truth.quaternion_wxyz.tolist(), math.degrees(roll), math.degrees(pitch), math.degrees(yaw),
-                  *truth.angular_velocity_frd_rad_s.tolist(), *truth.acceleration_ned_m_s2.tolist(),
-                  *truth.specific_force_frd_m_s2.tolist(), truth.air_density_kg_m3, truth.altitude_amsl_m,
-                  *truth.wind_ned_m_s.tolist(), float(truth.on_ground), truth.battery_voltage_v,
-                  truth.battery_current_a, truth.battery_soc, truth.battery_consumed_mah, *rotors.ravel().tolist(),
-                  *np.degrees(truth.servo_angle_rad).tolist())
-        self._write_line(self._row_format % values, t)
+        self._write_line(self._row_format % (t * 1e-6, *values[:self._n_values]), t)
 
     def close(self) -> None:
         if self.closed:

@@ -18,6 +18,7 @@ from pymavlink import mavutil  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
 from sitl.monitoring import Monitoring  # noqa: E402
 from sitl.plant import Plant  # noqa: E402
+from sitl.readout import Readout  # noqa: E402
 from sitl.truth_log import csv_columns, read_csv  # noqa: E402
 from sitl.trim import find_hover  # noqa: E402
 from sitl.types import ActuatorCommands  # noqa: E402
@@ -201,12 +202,13 @@ def test_a_full_disk_stops_the_log_with_one_warning_and_the_vehicle_flies_on(tmp
         (log_dir / name).symlink_to("/dev/full")
     said: list[str] = []
     log = TruthLog(log_dir, plant, rate_hz=0.0, warn=said.append)
+    readout = Readout(plant)
     idle = ActuatorCommands.idle(4, 0)
     for _ in range(500):
         plant.step(idle, 4000)
         t = plant.truth()
         log.write_frames([b"\xfd" + bytes(40)], t.time_us)
-        log.record(t)
+        log.record(t.time_us, readout.take())
     log.close()
     assert len(said) == 1 and "No space left on device" in said[0] and "the vehicle flies on" in said[0], said
     assert log.stopped and plant.truth().time_us == 500 * 4000
@@ -226,6 +228,7 @@ def test_each_csv_row_is_what_the_csv_module_writes_of_its_values(tmp_path, name
     a = load_airframe(resolve_airframe_path(name))
     plant = Plant(a, fidelity=fidelity)
     log = TruthLog(tmp_path, plant, rate_hz=0.0)
+    readout = Readout(plant)
     expected = io.StringIO()
     reference = csv.writer(expected)
     reference.writerow(csv_columns(a, plant.fidelity))
@@ -233,7 +236,7 @@ def test_each_csv_row_is_what_the_csv_module_writes_of_its_values(tmp_path, name
     for _ in range(150):
         plant.step(cmd, 4000)
         t = plant.truth()
-        log.record(t)
+        log.record(t.time_us, readout.take())
         roll, pitch, yaw = euler_from_quaternion(t.quaternion_wxyz)
         values = [*t.position_ned_m, *t.velocity_ned_m_s, *t.quaternion_wxyz, *np.degrees([roll, pitch, yaw]),
                   *t.angular_velocity_frd_rad_s, *t.acceleration_ned_m_s2, *t.specific_force_frd_m_s2,
