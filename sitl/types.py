@@ -2,11 +2,8 @@
 from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, fields
-from functools import cached_property
 
 import numpy as np
-
-from .rotations import euler_from_quaternion
 
 
 @dataclass
@@ -50,12 +47,6 @@ class Truth:
     battery_soc: float                       # 0..1
     battery_consumed_mah: float
     motor_current_a: np.ndarray              # DC current drawn by each ESC
-
-    @cached_property
-    def euler_rad(self) -> tuple[float, float, float]:
-        """(roll, pitch, yaw) of the quaternion (rotations.euler_from_quaternion), computed once: the
-        monitoring stream and the truth log both need it."""
-        return euler_from_quaternion(self.quaternion_wxyz)
 
     @classmethod
     def from_fields(cls, values: dict) -> "Truth":
