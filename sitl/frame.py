@@ -104,7 +104,7 @@ def rotor_thrust_torque(row, v_air_body, omega, rho, w, servo_state, servos, pro
     return t * row[R_THRUST_SCALE], q
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def rotor_thrusts(v_air_body, omega, rho, rotor_speed, servo_state, rotors, servos, prop_scalars, prop_rpm, prop_adv,
                   prop_ct, prop_cp, thrusts, torques, axis, axis_rate):
     """thrusts[i] (N) and torques[i] (shaft torque M_S, N m) of every rotor, as rotor_wrench finds them."""
@@ -114,7 +114,7 @@ def rotor_thrusts(v_air_body, omega, rho, rotor_speed, servo_state, rotors, serv
                                                      axis, axis_rate)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def rotor_wrench(v_air_body, omega, rho, rotor_speed, rotor_accel, servo_state, servo_accel,
                  rotors, servos, prop_scalars, prop_rpm, prop_adv, prop_ct, prop_cp,
                  force, moment, thrusts, torques, axis, axis_rate):

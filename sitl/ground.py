@@ -43,7 +43,7 @@ def _foot(j, pos_ned, vel_ned, dcm, omega, points, params):
     return params[G_STIFFNESS] * depth + params[G_DAMPING] * vz, vx, vy, vz
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def contact_count(pos_ned, vel_ned, dcm, omega, points, params):
     """The number of feet in contact (what add_contact_wrench returns), without their forces."""
     n_contact = 0
@@ -53,7 +53,7 @@ def contact_count(pos_ned, vel_ned, dcm, omega, points, params):
     return n_contact
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def add_contact_wrench(pos_ned, vel_ned, dcm, omega, points, params, force_ned, moment_body):
     """Add the ground forces (NED) and their moments about the CoG (body) of every foot; returns
     the number of feet in contact."""

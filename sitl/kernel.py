@@ -37,6 +37,13 @@ caller would release a reference it never got): they write into the arrays they 
 which allocate their scratch, keep it. The one-caller wrappers and the small physics helpers
 inline at numba's IR level (inline="always"): as separate functions each was its own LLVM module,
 optimised again in every caller (a cold compile 22.3 -> 19.1 s of CPU, a derivative 0.41 -> 0.35 us).
+The physics functions of a derivative evaluation and of the end-state loads (frame.rotor_wrench and
+rotor_thrusts, propeller.thrust_torque, ground.add_contact_wrench and contact_count,
+rigid_body.rigid_body_derivatives) compile once each and inline at LLVM's level instead
+(forceinline=True: alwaysinline once linked into the caller). A call passes every array argument
+as its 7 or 9 words (data, shape, strides, ...), so rotor_wrench's 20 arrays cost more than its
+arithmetic (a derivative 0.45 -> 0.27 us); inlined at numba's level each copy would be typed and
+compiled again (+4 s of CPU on a cold first_order plant, against +1 s this way).
 """
 from __future__ import annotations
 

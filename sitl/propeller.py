@@ -85,7 +85,7 @@ def coefficients(rpm, advance_ratio, speed_rpm, adv_grid, ct, cp):
     return _bilinear(ct, i, s, j, t), _bilinear(cp, i, s, j, t)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def thrust_torque(omega, v_axial, rho, scalars, speed_rpm, adv_grid, ct, cp):
     """Thrust T (N, along the thrust axis) and shaft torque M_S (N m, >= 0 opposing the spin).
 

@@ -17,7 +17,7 @@ POS, VEL, QUAT, RATE, RIGID_STATE_SIZE = 0, 3, 6, 10, 13
 B_MASS, B_INERTIA, B_KQ, B_DRAG, B_GRAVITY, B_SIZE = 0, 1, 4, 5, 8, 9
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def rigid_body_derivatives(x, dcm, force_body, force_ned, moment_body, body, dx):
     """Fill dx[0:13]. force_body: rotor, drag forces (FRD); force_ned: ground forces (NED)."""
     m = body[B_MASS]
