@@ -58,7 +58,7 @@ def initial_state(initial_soc: float) -> np.ndarray:
     return s
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def open_circuit_voltage(soc, params, table):
     """E(SOC) of the pack (seed 1 eq. 39): n_series times the per-cell table value."""
     grid = table[0]
@@ -76,7 +76,7 @@ def open_circuit_voltage(soc, params, table):
     return params[B_SERIES] * e
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def terminal_voltage(state, current, params, table):
     """U_AB = E(SOC) - I R_S - U_RC (seed 1 eq. 39), floored at 0 (the bus cannot reverse)."""
     v = open_circuit_voltage(state[S_SOC], params, table) - current * params[B_RS] - state[S_URC]
@@ -85,7 +85,7 @@ def terminal_voltage(state, current, params, table):
     return v
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def step(state, current, voltage, h, params):
     """Advance by h under a constant current I (A, > 0 discharging) at terminal voltage U_AB.
 
@@ -104,7 +104,7 @@ def step(state, current, voltage, h, params):
     state[S_VOLTAGE] = voltage
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def current_for_power(power, state, params, table):
     """Current that delivers an electrical power P at the terminals: U_AB I = P with eq. 39.
 

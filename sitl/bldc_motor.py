@@ -29,7 +29,7 @@ THIRD_PI = math.pi / 3.0
 TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def trapezoid(theta_e):
     """f(theta_e) of seed 1 eq. 32, for any angle (reduced to [0, 2 pi))."""
     t = theta_e
@@ -44,7 +44,7 @@ def trapezoid(theta_e):
     return -1.0
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def back_emf_shapes(theta_e, f):
     """f_a, f_b, f_c: eq. 26-28 (b lags a by 120 deg, c leads it by 120 deg)."""
     f[0] = trapezoid(theta_e)
@@ -52,7 +52,7 @@ def back_emf_shapes(theta_e, f):
     f[2] = trapezoid(theta_e + 2.0 * THIRD_PI)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def back_emf_shapes_one(theta_e, phase):
     """f of one phase (0 = a, 1 = b, 2 = c), eq. 26-28."""
     if phase == 0:
@@ -62,20 +62,20 @@ def back_emf_shapes_one(theta_e, phase):
     return trapezoid(theta_e + 2.0 * THIRD_PI)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def torque(k_e, f, i):
     """Electromagnetic torque M_e = k_i (f_a i_a + f_b i_b + f_c i_c), eq. 29, k_i = k_e."""
     return k_e * (f[0] * i[0] + f[1] * i[1] + f[2] * i[2])
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def exponential_current(i0, u, r, a):
     """Current after a sub-step of a winding r i + l di/dt = u with u held: exact, a = exp(-h r/l)."""
     i_inf = u / r
     return i_inf + (i0 - i_inf) * a
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def square_integral(i0, u, r, a, tau, h):
     """Integral of i^2 over the sub-step for the exact exponential solution (for copper loss)."""
     i_inf = u / r
@@ -83,7 +83,7 @@ def square_integral(i0, u, r, a, tau, h):
     return i_inf * i_inf * h + 2.0 * i_inf * d * tau * (1.0 - a) + d * d * 0.5 * tau * (1.0 - a * a)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def mean_current(i0, u, r, a, tau, h):
     """Mean of i over the sub-step for the exact exponential solution."""
     i_inf = u / r
@@ -95,7 +95,7 @@ def ripple_coefficient(ripple_resistance_ohm: float, inductance_h: float, pwm_fr
     return ripple_resistance_ohm / (12.0 * (inductance_h * pwm_frequency_hz) ** 2)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def pwm_ripple_loss(duty, v_dd, coef):
     """Loss of the PWM ripple current in the windings, drawn from the bus (no mean torque), W.
 
@@ -111,7 +111,7 @@ def pwm_ripple_loss(duty, v_dd, coef):
     return coef * ripple * ripple
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def shaft_speed_step(w, m_e, load_coef, damping, friction, inertia, h):
     """Eq. 25 with M_L = I_P dw/dt + M_S: (I_s + I_P) dw/dt = M_e - B w - M_f - M_S, M_S = c w^2.
 

@@ -28,7 +28,7 @@ def duty_curve(section) -> np.ndarray:
     return np.linspace(section.get("min_duty", 0.0), section.get("max_duty", 1.0), CURVE_POINTS)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def throttle_to_duty(throttle, dead_band, curve):
     """Target duty (0 when off) and whether the ESC drives the motor."""
     if throttle <= dead_band:
@@ -38,7 +38,7 @@ def throttle_to_duty(throttle, dead_band, curve):
     return curve[k] + (x - k) * (curve[k + 1] - curve[k]), True
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def ramp(duty, target, slew_per_s, h):
     """Duty after h under the slew-rate limit (slew_per_s <= 0: no ramp)."""
     if slew_per_s <= 0.0:
@@ -51,7 +51,7 @@ def ramp(duty, target, slew_per_s, h):
     return target
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def sector(theta_e, advance_rad):
     """Electrical sector 0..5 of the commutation table and the angle to its end (rad)."""
     pos = theta_e + advance_rad          # theta_e in [0, 2 pi), advance below 2 pi

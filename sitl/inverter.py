@@ -38,13 +38,13 @@ LOW_PHASE = (1, 1, 2, 2, 0, 0)
 ALL_KNOWN, NO_PATH = 3, -1
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def commutation(sector):
     """(high phase, low phase) of Table 1 for sector 0..5."""
     return HIGH_PHASE[sector], LOW_PHASE[sector]
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut=-1):
     """Leg voltages v (midpoint reference) and upper-device conduction fractions up.
 
@@ -107,7 +107,7 @@ def leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut=-1):
     return f
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _leg(on, high, low, duty, half, i, x, v, up):
     """Voltage of a connected leg x if defined (driven, or its diode conducting); False if floating."""
     up[x] = 0.0
@@ -126,7 +126,7 @@ def _leg(on, high, low, duty, half, i, x, v, up):
     return True
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _legs_with_cut(on, high, low, duty, v_dd, i, e, v, up, cut):
     """leg_voltages with phase cut disconnected: the line x-y of the two others is the only path.
 
@@ -164,7 +164,7 @@ def _legs_with_cut(on, high, low, duty, v_dd, i, e, v, up, cut):
     return NO_PATH
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def dc_current(up, i):
     """Current drawn from the DC link: sum of upper-device conduction fraction x leg current."""
     return up[0] * i[0] + up[1] * i[1] + up[2] * i[2]

@@ -337,7 +337,7 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
     battery.step(battery_state, current, v, dt, battery_params)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _ramp_response(y0, a0, a1, r, tau, t, ex):
     """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
 
@@ -352,7 +352,7 @@ def _ramp_response(y0, a0, a1, r, tau, t, ex):
     return y, integral, t_integral
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     """One commutation from current i0 (see sector_average).
 
@@ -384,7 +384,7 @@ def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
     return t_c, i1, torque_int, square_int
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _recovery(i1, u, r_line, tau, t_r):
     """Line current after t_r from i1 under u, its integral and the integral of its square."""
     if t_r <= 0.0:
@@ -394,7 +394,7 @@ def _recovery(i1, u, r_line, tau, t_r):
             square_integral(i1, u, r_line, a, tau, t_r))
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     """Periodic steady state of the 120-degree drive over two sectors (averaged level).
 
@@ -548,7 +548,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     return i_t, i_dc, copper, peak
 
 
-@njit(cache=True, _nrt=True, error_model="numpy")   # allocates its scratch; explicit, or it would inherit _nrt=False
+@njit(cache=True, _nrt=False, error_model="numpy")
 def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_params, table, esc_charge):
     """Sector-averaged motors (sector_average) over sub-steps of at most averaged_substep_s.
 
@@ -562,14 +562,13 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
     n_sub = max(1, int(math.ceil(dt / p[0, H_AVG] - 1e-9)))
     h = dt / n_sub
     rs = battery_params[battery.B_RS]
-    on = np.zeros(n, dtype=np.bool_)
     for _ in range(n_sub):
         e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
         v_last = battery_state[S_VOLTAGE] if battery_state[S_VOLTAGE] > 0.0 else e_oc
         slope = 0.0
         for r in range(n):
-            target, on[r] = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])
-            d = ramp(drive_state[r, DUTY], target, p[r, SLEW], h) if on[r] else 0.0
+            target, on = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])
+            d = ramp(drive_state[r, DUTY], target, p[r, SLEW], h) if on else 0.0
             drive_state[r, DUTY] = d
             slope += d * d / (2.0 * p[r, R_PH])
         v = max((e_oc - rs * (battery_state[S_CURRENT] - slope * v_last)) / (1.0 + rs * slope), 0.0)
@@ -577,8 +576,8 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         for r in range(n):
             w = drive_state[r, W]
             est_rate = drive_state[r, EST_RATE] if _track_sync(drive_state[r], p[r], p[r, POLE_PAIRS] * w) else -1.0
-            i_t, i_dc, copper, peak = _averaged_drive(on[r], drive_state[r, DUTY], v, w, p[r], drive_state[r, IC],
-                                                      est_rate)
+            on = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])[1]   # as above
+            i_t, i_dc, copper, peak = _averaged_drive(on, drive_state[r, DUTY], v, w, p[r], drive_state[r, IC], est_rate)
             i_dc += p[r, QUIESCENT]
             drive_state[r, E_ESC] += v * p[r, QUIESCENT] * h
             total += i_dc
@@ -597,7 +596,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
         battery.step(battery_state, total, v, h, battery_params)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _track_sync(ds, p, w_e):
     """Start or end an ESC desync (DESYNC column) for one rotor; True while the ESC has lost it.
 
