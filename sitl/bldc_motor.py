@@ -31,10 +31,17 @@ TWO_PI = 2.0 * math.pi
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def trapezoid(theta_e):
-    """f(theta_e) of seed 1 eq. 32, for any angle (reduced to [0, 2 pi))."""
+    """f(theta_e) of seed 1 eq. 32, for any angle (reduced to [0, 2 pi)).
+
+    The callers' angles are within one turn of [0, 2 pi): there one addition or subtraction of
+    2 pi gives the very double t % 2 pi gives (in [2 pi, 4 pi), t - 2 pi is exact by Sterbenz's
+    lemma, as fmod is; in (-2 pi, 0), Python's % is fmod(t, 2 pi) = t, plus 2 pi), without the
+    call to fmod (a tenth of the switching level's time)."""
     t = theta_e
-    if t < 0.0 or t >= TWO_PI:
-        t = t % TWO_PI
+    if t >= TWO_PI:
+        t = t - TWO_PI if t < 2.0 * TWO_PI else t % TWO_PI
+    elif t < 0.0:
+        t = t + TWO_PI if t > -TWO_PI else t % TWO_PI
     if t < THIRD_PI:
         return 6.0 / math.pi * t - 1.0
     if t < math.pi:
