@@ -343,11 +343,10 @@ def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
-def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, params, load_coef):
+def update_load_coef(rotor_speed, torques, rho, params, load_coef):
     """Aerodynamic load coefficient c (M_S = c w^2) of each rotor for the next step, from the shaft
-    torques just evaluated; below LOAD_PROBE_RAD_S (where the advance ratio is ill-defined) the static
-    coefficient at that speed."""
-    rho = isa(home_alt - x[POS + 2])[2]
+    torques just evaluated at air density rho; below LOAD_PROBE_RAD_S (where the advance ratio is
+    ill-defined) the static coefficient at that speed."""
     for i in range(rotor_speed.shape[0]):
         w = rotor_speed[i]
         if w > LOAD_PROBE_RAD_S:
@@ -378,7 +377,7 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
     for a in range(3):
         out.accel_ned[a] = (x[VEL + a] - v0[a]) / dt
     end_state_loads(x, state.drive[:, 0], wind_ned, home_alt, params, out, scratch)
-    update_load_coef(x, state.drive[:, 0], out.thrusts, out.torques, home_alt, params, state.load_coef)
+    update_load_coef(state.drive[:, 0], out.torques, out.diag[D_RHO], params, state.load_coef)   # rho of the end state
     for j in range(x.shape[0]):
         if not np.isfinite(x[j]):
             return False

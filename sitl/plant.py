@@ -185,8 +185,9 @@ class Plant:
         self._prop_out[self.n_rotors:self.n_rotors + 4] = propulsion.battery_readout(self.propulsion,
                                                                                       self.battery_state)
         self._load_coef[:] = 0.0
-        kernel.update_load_coef(self.x, self.drive_state[:, 0], self._thrusts, self._torques, self.home_altitude_m,
-                                self.params, self._load_coef)
+        kernel.update_load_coef(self.drive_state[:, 0], self._torques,
+                                float(kernel.isa(self.home_altitude_m - self.x[POS + 2])[2]), self.params,
+                                self._load_coef)
         dcm_body_to_ned(self.x[QUAT:QUAT + 4], self._dcm)
 
     def update_faults(self) -> None:
