@@ -265,7 +265,7 @@ def _air(x, wind_ned, home_alt, scratch):
     return isa(home_alt - x[POS + 2])[2]
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, params, dx, out, scratch):
     """State derivative dx of x = [rigid body (13), servo angle and rate per servo] (params: a
     KernelParams); also each rotor's thrust and shaft torque, and diag, into out (StepOutputs)."""
@@ -313,31 +313,32 @@ def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, out, scratch):
                                      params.gear_params)
 
 
+# classical RK4: stage i evaluated at t0 + c_i h, at x + c_i h k_(i-1)
+RK4_NODES = (0.0, 0.5, 0.5, 1.0)
+
+
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out, scratch):
     """Advance x by h with classical RK4; rotor speed = speed0 + accel * t, t from t0 (out: the
-    StepOutputs the derivative evaluations write their thrusts, torques and diag to)."""
+    StepOutputs the derivative evaluations write their thrusts, torques and diag to). The four
+    stages are one loop, so that derivatives() inlines once."""
     n = x.shape[0]
     rk = scratch.rk
-    k1, k2, k3, k4 = rk[0:n], rk[n:2 * n], rk[2 * n:3 * n], rk[3 * n:4 * n]
     xs = rk[4 * n:5 * n]
     w = rk[5 * n:5 * n + speed0.shape[0]]
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * t0
-    derivatives(x, w, accel, servo_cmd, wind_ned, home_alt, params, k1, out, scratch)
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * (t0 + 0.5 * h)
-    for j in range(n):
-        xs[j] = x[j] + 0.5 * h * k1[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k2, out, scratch)
-    for j in range(n):
-        xs[j] = x[j] + 0.5 * h * k2[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k3, out, scratch)
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * (t0 + h)
-    for j in range(n):
-        xs[j] = x[j] + h * k3[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k4, out, scratch)
+    for stage in range(4):
+        c = RK4_NODES[stage]
+        for i in range(w.shape[0]):
+            w[i] = speed0[i] + accel[i] * (t0 + c * h)
+        if stage == 0:
+            for j in range(n):
+                xs[j] = x[j]
+        else:
+            k = rk[(stage - 1) * n:stage * n]
+            for j in range(n):
+                xs[j] = x[j] + c * h * k[j]
+        derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, rk[stage * n:(stage + 1) * n], out, scratch)
+    k1, k2, k3, k4 = rk[0:n], rk[n:2 * n], rk[2 * n:3 * n], rk[3 * n:4 * n]
     for j in range(n):
         x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
