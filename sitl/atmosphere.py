@@ -44,7 +44,7 @@ def _in_layer(height_above_base_m, base_temperature_k, base_pressure_pa, lapse_k
 _LAYER_BASE_K, _LAYER_BASE_PA = _layer_bases()
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def isa(altitude_m):
     """(temperature K, static pressure Pa, density kg/m^3) at a geopotential altitude."""
     if altitude_m < _LAYER_BASE_M[0]:          # the troposphere (and below sea level): every flight

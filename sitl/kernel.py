@@ -33,17 +33,23 @@ reference counting of arrays, an atomic operation through a call on every view a
 taken, cost more than half of a derivative evaluation (1.0 -> 0.41 us for the tricopter). Without
 it a function must neither allocate (numba refuses to compile that) nor return an array (its
 caller would release a reference it never got): they write into the arrays they are given
-(tests/test_kernel_compile.py checks the return types). Only propulsion._averaged and _switching,
-which allocate their scratch, keep it. The one-caller wrappers and the small physics helpers
+(tests/test_kernel_compile.py checks the return types). Only propulsion._switching, which
+allocates its scratch, keeps it. The one-caller wrappers and the small physics helpers
 inline at numba's IR level (inline="always"): as separate functions each was its own LLVM module,
 optimised again in every caller (a cold compile 22.3 -> 19.1 s of CPU, a derivative 0.41 -> 0.35 us).
-The physics functions of a derivative evaluation and of the end-state loads (frame.rotor_wrench and
-rotor_thrusts, propeller.thrust_torque, ground.add_contact_wrench and contact_count,
-rigid_body.rigid_body_derivatives) compile once each and inline at LLVM's level instead
-(forceinline=True: alwaysinline once linked into the caller). A call passes every array argument
-as its 7 or 9 words (data, shape, strides, ...), so rotor_wrench's 20 arrays cost more than its
-arithmetic (a derivative 0.45 -> 0.27 us); inlined at numba's level each copy would be typed and
-compiled again (+4 s of CPU on a cold first_order plant, against +1 s this way).
+The larger functions of the hot path (derivatives and the physics it calls: frame.rotor_wrench,
+propeller.thrust_torque, ground.add_contact_wrench, rigid_body.rigid_body_derivatives,
+atmosphere.isa; the end-state loads' rotor_thrusts and contact_count; the drive chain's
+sector_average and its parts, _averaged_drive and the battery, esc, inverter and bldc_motor
+helpers) compile once each and inline at LLVM's level instead (forceinline=True: alwaysinline once
+linked into the caller). A call passes every array argument as its 7 or 9 words (data, shape,
+strides, ...): rotor_wrench's 20 arrays cost more than its arithmetic, and a fifth of a derivative
+evaluation was its caller pushing 216 words (a derivative 0.45 -> 0.27 us; inlining derivatives
+too, a first_order step 1.78 -> 1.59 us).
+Inlined at numba's level each copy would be typed and compiled again (+4 s of CPU on a cold
+first_order plant, against +1 s this way). rk4_step's stages are one loop, so that derivatives
+inlines once. numba passes forceinline on to the functions a forceinlined one calls unless they
+set it themselves: the fault paths, which need not be inlined, say forceinline=False.
 """
 from __future__ import annotations
 

@@ -439,7 +439,7 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=False)   # a fault's path: explicit, or it inherits it
 def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     """A line current i0 > 0 decaying through a diode, L_ph di/dt = a0 + a1 t - R_ph i (per phase),
     until it reaches zero (Newton from the linear estimate; at most t_max). Returns (duration,
@@ -459,7 +459,7 @@ def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     return t_d, integral, t_integral, t_d * i0 * i0 / 3.0
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=False)   # a fault's path: explicit, or it inherits it
 def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     """Mean torque current and mean sum i_x^2 over an electrical period with one phase open.
 
@@ -485,7 +485,7 @@ def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
     return torque_int / (6.0 * t_s), square_int / (6.0 * t_s)
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
     """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor.
 
