@@ -33,10 +33,23 @@ reference counting of arrays, an atomic operation through a call on every view a
 taken, cost more than half of a derivative evaluation (1.0 -> 0.41 us for the tricopter). Without
 it a function must neither allocate (numba refuses to compile that) nor return an array (its
 caller would release a reference it never got): they write into the arrays they are given
-(tests/test_kernel_compile.py checks the return types). Only propulsion._averaged and _switching,
-which allocate their scratch, keep it. The one-caller wrappers and the small physics helpers
+(tests/test_kernel_compile.py checks the return types). Only propulsion._switching, which
+allocates its scratch, keeps it. The one-caller wrappers and the small physics helpers
 inline at numba's IR level (inline="always"): as separate functions each was its own LLVM module,
 optimised again in every caller (a cold compile 22.3 -> 19.1 s of CPU, a derivative 0.41 -> 0.35 us).
+The larger functions of the hot path (derivatives and the physics it calls: frame.rotor_wrench,
+propeller.thrust_torque, ground.add_contact_wrench, rigid_body.rigid_body_derivatives,
+atmosphere.isa; the end-state loads' rotor_thrusts and contact_count; the drive chain's
+sector_average and its parts, _averaged_drive and the battery, esc, inverter and bldc_motor
+helpers) compile once each and inline at LLVM's level instead (forceinline=True: alwaysinline once
+linked into the caller). A call passes every array argument as its 7 or 9 words (data, shape,
+strides, ...): rotor_wrench's 20 arrays cost more than its arithmetic, and a fifth of a derivative
+evaluation was its caller pushing 216 words (a derivative 0.45 -> 0.27 us; inlining derivatives
+too, a first_order step 1.78 -> 1.59 us).
+Inlined at numba's level each copy would be typed and compiled again (+4 s of CPU on a cold
+first_order plant, against +1 s this way). rk4_step's stages are one loop, so that derivatives
+inlines once. numba passes forceinline on to the functions a forceinlined one calls unless they
+set it themselves: the fault paths, which need not be inlined, say forceinline=False.
 """
 from __future__ import annotations
 
@@ -258,7 +271,7 @@ def _air(x, wind_ned, home_alt, scratch):
     return isa(home_alt - x[POS + 2])[2]
 
 
-@njit(cache=True, _nrt=False, error_model="numpy")
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def derivatives(x, rotor_speed, rotor_accel, servo_cmd, wind_ned, home_alt, params, dx, out, scratch):
     """State derivative dx of x = [rigid body (13), servo angle and rate per servo] (params: a
     KernelParams); also each rotor's thrust and shaft torque, and diag, into out (StepOutputs)."""
@@ -306,41 +319,41 @@ def end_state_loads(x, rotor_speed, wind_ned, home_alt, params, out, scratch):
                                      params.gear_params)
 
 
+# classical RK4: stage i evaluated at t0 + c_i h, at x + c_i h k_(i-1)
+RK4_NODES = (0.0, 0.5, 0.5, 1.0)
+
+
 @njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 def rk4_step(x, h, t0, speed0, accel, servo_cmd, wind_ned, home_alt, params, out, scratch):
     """Advance x by h with classical RK4; rotor speed = speed0 + accel * t, t from t0 (out: the
-    StepOutputs the derivative evaluations write their thrusts, torques and diag to)."""
+    StepOutputs the derivative evaluations write their thrusts, torques and diag to). The four
+    stages are one loop, so that derivatives() inlines once."""
     n = x.shape[0]
     rk = scratch.rk
-    k1, k2, k3, k4 = rk[0:n], rk[n:2 * n], rk[2 * n:3 * n], rk[3 * n:4 * n]
     xs = rk[4 * n:5 * n]
     w = rk[5 * n:5 * n + speed0.shape[0]]
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * t0
-    derivatives(x, w, accel, servo_cmd, wind_ned, home_alt, params, k1, out, scratch)
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * (t0 + 0.5 * h)
-    for j in range(n):
-        xs[j] = x[j] + 0.5 * h * k1[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k2, out, scratch)
-    for j in range(n):
-        xs[j] = x[j] + 0.5 * h * k2[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k3, out, scratch)
-    for i in range(w.shape[0]):
-        w[i] = speed0[i] + accel[i] * (t0 + h)
-    for j in range(n):
-        xs[j] = x[j] + h * k3[j]
-    derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, k4, out, scratch)
+    for stage in range(4):
+        c = RK4_NODES[stage]
+        for i in range(w.shape[0]):
+            w[i] = speed0[i] + accel[i] * (t0 + c * h)
+        if stage == 0:
+            for j in range(n):
+                xs[j] = x[j]
+        else:
+            k = rk[(stage - 1) * n:stage * n]
+            for j in range(n):
+                xs[j] = x[j] + c * h * k[j]
+        derivatives(xs, w, accel, servo_cmd, wind_ned, home_alt, params, rk[stage * n:(stage + 1) * n], out, scratch)
+    k1, k2, k3, k4 = rk[0:n], rk[n:2 * n], rk[2 * n:3 * n], rk[3 * n:4 * n]
     for j in range(n):
         x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
-def update_load_coef(x, rotor_speed, thrusts, torques, home_alt, params, load_coef):
+def update_load_coef(rotor_speed, torques, rho, params, load_coef):
     """Aerodynamic load coefficient c (M_S = c w^2) of each rotor for the next step, from the shaft
-    torques just evaluated; below LOAD_PROBE_RAD_S (where the advance ratio is ill-defined) the static
-    coefficient at that speed."""
-    rho = isa(home_alt - x[POS + 2])[2]
+    torques just evaluated at air density rho; below LOAD_PROBE_RAD_S (where the advance ratio is
+    ill-defined) the static coefficient at that speed."""
     for i in range(rotor_speed.shape[0]):
         w = rotor_speed[i]
         if w > LOAD_PROBE_RAD_S:
@@ -371,7 +384,7 @@ def _mechanics(state, servo_cmd, wind_ned, dt, n_sub, home_alt, params, out, scr
     for a in range(3):
         out.accel_ned[a] = (x[VEL + a] - v0[a]) / dt
     end_state_loads(x, state.drive[:, 0], wind_ned, home_alt, params, out, scratch)
-    update_load_coef(x, state.drive[:, 0], out.thrusts, out.torques, home_alt, params, state.load_coef)
+    update_load_coef(state.drive[:, 0], out.torques, out.diag[D_RHO], params, state.load_coef)   # rho of the end state
     for j in range(x.shape[0]):
         if not np.isfinite(x[j]):
             return False
