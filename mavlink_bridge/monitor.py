@@ -88,6 +88,7 @@ MONITOR_BASE_PORT = 15600
 SYSID_BASE = 200
 COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 MAX_PEERS = 8
+NEVER_US = 2 ** 62                           # sim time of a stream that is off
 UINT16_MAX = 65535
 MAV_TYPES = {3: mavlink.MAV_TYPE_TRICOPTER, 4: mavlink.MAV_TYPE_QUADROTOR, 6: mavlink.MAV_TYPE_HEXAROTOR,
              8: mavlink.MAV_TYPE_OCTOROTOR}
@@ -261,6 +262,7 @@ class MonitorLink:
         self._esc_counter = 0
         self._last: tuple = (0, None)          # the last published (sim time us, readout)
         self._last_sim_us = -1
+        self.next_stream_us = 0                # the earliest sim time a stream is due (publish)
         self._last_heartbeat_wall = 0.0
         self._send_lock = threading.RLock()      # reentrant: SYS_STATUS may send a STATUSTEXT while packed
         self.peers: list[tuple[str, int]] = []
@@ -305,14 +307,19 @@ class MonitorLink:
 
     def publish(self, time_us: int, values) -> None:
         """The state after a step (the plant's readout, sitl.readout; daemon thread): send every
-        stream that is due in sim time, packed and written to the .tlog together."""
+        stream that is due in sim time, packed and written to the .tlog together. ``next_stream_us``
+        is then the earliest sim time a stream is due again."""
         t = time_us
         if t < self._last_sim_us:             # the plant was reset: streams start over
             for s in self.streams.values():
                 s.next_us = 0
+            self.next_stream_us = 0
         self._last = (t, values)
         self._last_sim_us = t
+        if t < self.next_stream_us and not self._once:
+            return
         due_names = []
+        earliest = NEVER_US
         for name, s in self.streams.items():
             due = s.interval_us > 0 and t >= s.next_us
             if due or self._once and name in self._once:
@@ -320,6 +327,9 @@ class MonitorLink:
                 due_names.append(name)
                 if due:
                     s.next_us = s.next_us + s.interval_us if s.next_us + s.interval_us > t else t + s.interval_us
+            if s.interval_us > 0 and s.next_us < earliest:
+                earliest = s.next_us
+        self.next_stream_us = earliest
         if due_names:
             self._send_streams(due_names, t, values)
 
@@ -598,6 +608,7 @@ class MonitorLink:
             return mavlink.MAV_RESULT_DENIED
         s.interval_us = interval_us
         s.next_us = 0
+        self.next_stream_us = 0
         return mavlink.MAV_RESULT_ACCEPTED
 
     def close(self) -> None:

@@ -211,10 +211,7 @@ class Monitoring:
         s = self.wind.settings
         if s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:
             return t
-        due = t + PARAM_POLL_US
-        for stream in self.monitor.streams.values():
-            if stream.interval_us > 0 and stream.next_us < due:
-                due = stream.next_us
+        due = min(t + PARAM_POLL_US, self.monitor.next_stream_us)
         if self.truth_log and not self.truth_log.closed:
             due = min(due, self.truth_log.next_row_us)
         if self.scenario is not None:

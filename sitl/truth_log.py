@@ -25,6 +25,7 @@ import datetime as _dt
 import json
 import math
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -76,6 +77,8 @@ class TruthLog:
         self.max_bytes = max_bytes
         self.warn = warn
         self.bytes_written = 0
+        self._lock = threading.Lock()       # .tlog: the receiver thread's replies too
+        self.closed = False
         self.stopped: str | None = None      # why logging stopped early (cap, write error)
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -96,7 +99,6 @@ class TruthLog:
         self._n_values = len(columns) - 1
         self._next_us = 0
         self._last_us = -1
-        self.closed = False
 
     @property
     def tlog_path(self) -> Path:
@@ -109,11 +111,11 @@ class TruthLog:
     def write_frames(self, frames, sim_us: int) -> None:
         """MAVLink frames sent or received at one sim time into the .tlog, each behind its time stamp
         (the monitoring link calls this with the frames of each of its calls: one write for them all)."""
-        if self.closed or self.stopped:
-            return
         stamp = struct.pack(">Q", self.start_epoch_us + int(sim_us))
         data = stamp + stamp.join(frames)
-        if self._room_for(len(data), sim_us):
+        with self._lock:
+            if self.closed or self.stopped or not self._room_for(len(data), sim_us):
+                return
             try:
                 self._tlog.write(data)
             except OSError as e:
@@ -128,7 +130,9 @@ class TruthLog:
 
     def _write_line(self, line: str, sim_us: int) -> None:
         """One CSV line, CR LF ended (what the csv module's default dialect writes)."""
-        if self._room_for(len(line), sim_us):
+        with self._lock:
+            if self.closed or self.stopped or not self._room_for(len(line), sim_us):
+                return
             try:
                 self._csv_file.write(line)
             except OSError as e:
@@ -166,9 +170,10 @@ class TruthLog:
         self._write_line(self._row_format % (t * 1e-6, *values[:self._n_values]), t)
 
     def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
         for f, path in ((self._tlog, self.tlog_path), (self._csv_file, self.csv_path)):
             try:
                 f.close()                      # flushes: a full disk shows here too
