@@ -8,10 +8,12 @@ order, the electrical propulsion of that level (propulsion._averaged or _switchi
 the step; stage "propulsion") and then the link (stage "link"), while this process compiles the
 mechanics (the ground equilibrium's derivatives, then the step). ``wait(stage)`` holds this
 process back until the helper has cached that stage, which it then loads instead of compiling.
-A PX4 run's main process also compiles the link's frame codec first, before its step kernel (it
-would wait for the propulsion otherwise): when the helper's link stage gets to the codec, after the
-sensors, it loads it from the cache. On 2 cores that took the cold first ``sitl demo`` from 35.7 s to
-its first flight line down to about 30 s (docs/performance.md).
+A PX4 run's main process also compiles the link's sensors first, before its step kernel (it would
+wait for the propulsion otherwise), while the helper's link stage begins with the frame codec: by
+the time the helper builds the link, the sensors are in the cache. The helper's chain (propulsion,
+link, then PX4's compiled exchange, which links all of it again) is the longer one, and the sensors
+are the larger compile of the two (8 s against 7 s for the codec, cold, on this VM); the figures are
+in docs/performance.md.
 
 It starts only when a core is idle. The helper says what it compiles as this process does
 (compile_notice.py, lines marked "second core"), and ends with its parent: its stdin is a pipe from it, and ``close`` stops it. A warm cache
@@ -146,8 +148,10 @@ def _compile_link(airframe, fidelity: str, link: str) -> None:
     first)."""
     from .daemon import make_link
     if link == "px4":
+        from mavlink_bridge.px4 import compile_codec
         from .plant import Plant
         from .sensors import Home
+        compile_codec(airframe)      # first: the main process compiles the link's sensors meanwhile
         home = Home.from_env()
         plant = Plant(airframe, fidelity=fidelity, home_altitude_m=home.alt_m)
         make_link("px4", airframe, port=0, home=home, plant=plant, log=lambda *a: None).close()

@@ -283,7 +283,7 @@ def run_command(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
     from sitl.plant import Plant
     from sitl.readout import Readout
-    from sitl.sensors import Home, SensorConfig
+    from sitl.sensors import Home, SensorConfig, SensorSuite
 
     try:
         options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
@@ -293,8 +293,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
         with compile_ahead.start(airframe.path, args.fidelity or airframe.fidelity, args.autopilot) as ahead:
             plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
             if ahead.active and args.autopilot == "px4":
-                from mavlink_bridge.px4 import compile_codec
-                compile_codec(airframe)          # while the second core compiles the propulsion
+                SensorSuite(home)                # the link's sensors, while the second core compiles the propulsion
             ahead.wait("propulsion")
             plant.warm_up()
             Readout(plant).take()           # the monitoring's readout compiles while the second core does the link
@@ -362,10 +361,10 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     import numpy as np
 
     from mavlink_bridge.fake_px4 import FakePx4, demo_mission
-    from mavlink_bridge.px4 import Px4Link, compile_codec
+    from mavlink_bridge.px4 import Px4Link
     from sitl.plant import Plant
     from sitl.readout import Readout
-    from sitl.sensors import Home
+    from sitl.sensors import Home, SensorSuite
 
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
     home = Home.from_env()
@@ -374,7 +373,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     with compile_ahead.start(airframe.path, airframe.fidelity, "px4") as ahead:   # a cold cache: the second core
         plant = Plant(airframe, home_altitude_m=home.alt_m)
         if ahead.active:
-            compile_codec(airframe)              # while the second core compiles the propulsion
+            SensorSuite(home)                    # the link's sensors, while the second core compiles the propulsion
         ahead.wait("propulsion")
         plant.warm_up()
         if monitoring_args is not None:

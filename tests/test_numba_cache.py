@@ -64,6 +64,20 @@ def test_the_codec_a_cold_main_process_compiles_is_the_one_the_link_uses():
     assert _probe(probe) == "[1, 1, 1, 1, 1] [1, 1, 1, 1, 1]"
 
 
+def test_the_sensors_a_cold_main_process_compiles_are_the_ones_the_link_uses():
+    """A cold PX4 run's main process compiles the link's sensors (a SensorSuite of the home) while
+    the second core compiles the propulsion and then the codec (sitl.daemon, sitl.compile_ahead): for
+    the link's very argument types, so that the link then adds no signature of its own."""
+    probe = ("from mavlink_bridge.px4 import Px4Link; from sitl import sensors;"
+             "from sitl.airframe import load_airframe, resolve_airframe_path;"
+             "airframe = load_airframe(resolve_airframe_path('tricopter'));"
+             "fs = [sensors.sensor_step, sensors.readings_finite, sensors.gather_sensor_inputs];"
+             "sensors.SensorSuite(sensors.Home.from_env()); before = [len(f.signatures) for f in fs];"
+             "Px4Link(airframe, port=0, log=lambda s: None).close();"
+             "print(before, [len(f.signatures) for f in fs])")
+    assert _probe(probe) == "[1, 1, 1] [1, 1, 1]"
+
+
 def test_ardupilot_link_has_its_per_step_code_compiled_before_it_listens():
     """ArduCopter waits 100 ms for each reply: the decoder and both reply writers are compiled (or
     loaded from the cache) for the very argument types of a run by the time the port is open, so
