@@ -21,7 +21,6 @@ import numpy as np
 
 from . import options
 from .airframe import AirframeError, load_airframe, resolve_airframe_path
-from .atmosphere import STANDARD_GRAVITY_M_S2
 
 
 def _airframe_arg(p: argparse.ArgumentParser, flag: bool = True) -> None:
@@ -35,6 +34,7 @@ def _airframe_arg(p: argparse.ArgumentParser, flag: bool = True) -> None:
 # --- sitl airframe check ------------------------------------------------------------------------
 def cmd_airframe_check(args) -> int:
     from .plant import Plant
+    from .atmosphere import STANDARD_GRAVITY_M_S2       # numba: not in every command's start-up
     from .trim import find_hover, full_throttle_thrust
     status = 0
     for name in args.files:

@@ -22,6 +22,8 @@ would without it.
 """
 from __future__ import annotations
 
+import glob
+import hashlib
 import os
 import select
 import subprocess
@@ -31,17 +33,26 @@ import time
 from pathlib import Path
 
 STAGES = ("propulsion", "link")
+FIDELITIES = ("mechanical", "first_order", "averaged", "switching")   # sitl.propulsion.LEVELS
 WAIT_LIMIT_S = 300.0            # a helper that says nothing for this long is not waited for
 
 
-def _step_is_cached(level: int) -> bool:
-    """Whether numba's cache has an index for this level's step kernel (the cache folder is keyed by
-    the compiled sources, sitl/__init__.py: an index there is this code's)."""
-    from . import kernel
-    try:
-        return os.path.exists(kernel.PLANT_STEPS[level]._cache._cache_file._index_path)
-    except AttributeError:           # another numba's internals: take it as warm, compile here
-        return True
+def step_cache_folder() -> str:
+    """The folder of numba's cache that holds this package's compiled functions, named as numba's
+    cache locator for NUMBA_CACHE_DIR names it (the source folder's name and the SHA-1 of its
+    path), found without importing numba: a cold run starts its helper before its own 1.5 s of
+    imports. tests/test_compile_ahead.py checks it against numba's own path."""
+    source_dir = os.path.dirname(os.path.abspath(__file__))
+    folder = f"{os.path.basename(source_dir)}_{hashlib.sha1(source_dir.encode()).hexdigest()}"
+    return os.path.join(os.path.abspath(os.environ.get("NUMBA_CACHE_DIR", "")), folder)
+
+
+def step_is_cached(fidelity: str) -> bool:
+    """Whether numba's cache has an index for this level's step kernel (sitl/kernel.py
+    ``step_<fidelity>``: ``kernel.step_<fidelity>-<line>.py<version>.nbi``). The cache folder is
+    keyed by the compiled sources (sitl/__init__.py): an index there is this code's."""
+    version = f"py{sys.version_info[0]}{sys.version_info[1]}"
+    return bool(glob.glob(os.path.join(glob.escape(step_cache_folder()), f"kernel.step_{fidelity}-*.{version}.nbi")))
 
 
 class CompileAhead:
@@ -113,9 +124,9 @@ def start(airframe_path, fidelity: str, link: str | None) -> CompileAhead:
     """A helper compiling fidelity's propulsion and then the link ("px4", "ardupilot" or None) for
     this airframe, if this level's step is not in numba's cache yet and at least half a core is
     idle (on a machine whose cores are taken the helper only adds its own imports and compiles:
-    12.7 s of CPU more for a tricopter demo, docs/performance.md)."""
-    from . import propulsion
-    if _step_is_cached(propulsion.LEVELS[fidelity]) or idle_cores() < 0.5:
+    12.7 s of CPU more for a tricopter demo, docs/performance.md). Imports nothing heavy: a run
+    calls it before it imports the plant, so that both processes import at once."""
+    if fidelity not in FIDELITIES or step_is_cached(fidelity) or idle_cores() < 0.5:
         return CompileAhead()
     cmd = [sys.executable, "-m", "sitl.compile_ahead", str(Path(airframe_path).resolve()), fidelity, link or "none"]
     # run from the folder that holds this sitl package, so that "-m" imports this very code

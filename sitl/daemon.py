@@ -281,16 +281,17 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int:
-    from sitl.plant import Plant
-    from sitl.readout import Readout
-    from sitl.sensors import Home, SensorConfig, SensorSuite
-
     try:
         options.check_instance_ports(args.autopilot, args.instance, getattr(args, "count", 1), args.udp)
         airframe = load_airframe(resolve_airframe_path(args.airframe))
         speed = None if args.fast else (args.speed if args.speed is not None else speed_from_env())
-        home = Home.from_env()
+        # a cold cache: the second core starts compiling while this process imports the plant
         with compile_ahead.start(airframe.path, args.fidelity or airframe.fidelity, args.autopilot) as ahead:
+            from sitl.plant import Plant
+            from sitl.readout import Readout
+            from sitl.sensors import Home, SensorConfig, SensorSuite
+
+            home = Home.from_env()
             plant = Plant(airframe, fidelity=args.fidelity, home_altitude_m=home.alt_m)
             if ahead.active and args.autopilot == "px4":
                 SensorSuite(home)                # the link's sensors, while the second core compiles the propulsion
@@ -358,19 +359,20 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
     link, sim parameters, scenario and truth log; its port is checked before the compile (the default
     15600, if taken, gives way to a free one). A flight that fails (a waypoint not reached, the fake
     PX4 timing out) returns a summary with ``completed`` False and ``failure`` saying why."""
-    import numpy as np
-
-    from mavlink_bridge.fake_px4 import FakePx4, demo_mission
-    from mavlink_bridge.px4 import Px4Link
-    from sitl.plant import Plant
-    from sitl.readout import Readout
-    from sitl.sensors import Home, SensorSuite
-
     airframe = load_airframe(resolve_airframe_path(str(airframe_path)))
-    home = Home.from_env()
-    if monitoring_args is not None:
-        monitoring_args = _demo_monitoring_port(monitoring_args, log)
-    with compile_ahead.start(airframe.path, airframe.fidelity, "px4") as ahead:   # a cold cache: the second core
+    # a cold cache: the second core starts compiling while this process imports the plant
+    with compile_ahead.start(airframe.path, airframe.fidelity, "px4") as ahead:
+        if monitoring_args is not None:
+            monitoring_args = _demo_monitoring_port(monitoring_args, log)
+        import numpy as np
+
+        from mavlink_bridge.fake_px4 import FakePx4, demo_mission
+        from mavlink_bridge.px4 import Px4Link
+        from sitl.plant import Plant
+        from sitl.readout import Readout
+        from sitl.sensors import Home, SensorSuite
+
+        home = Home.from_env()
         plant = Plant(airframe, home_altitude_m=home.alt_m)
         if ahead.active:
             SensorSuite(home)                    # the link's sensors, while the second core compiles the propulsion

@@ -23,9 +23,6 @@ import os
 import socket
 
 from . import options
-from .readout import Readout
-from .scenario import ScenarioPlayer, load_scenario
-from .sim_params import build_table, parse_assignment
 from .truth_log import DEFAULT_MAX_MB, TruthLog, make_log_dir
 from .wind import Wind
 
@@ -126,7 +123,13 @@ class Monitoring:
                  host: str = "127.0.0.1", sysid: int | None = None, params=(), scenario=None,
                  log_dir=DEFAULT_LOG_BASE, log_rate_hz: float = 50.0, log_max_mb: float = DEFAULT_MAX_MB,
                  rates=None, targets=(), log=print, key: bytes | None = None, insecure: bool = False):
+        # compiled code (numba) imported here, not with the module: the command line's parser
+        # (add_monitoring_arguments) stays light, and a cold run's second core starts at once
         from mavlink_bridge import monitor
+
+        from .readout import Readout
+        from .scenario import ScenarioPlayer, load_scenario
+        from .sim_params import build_table, parse_assignment
 
         check_monitor_host(host, key, insecure)
         self.plant = plant

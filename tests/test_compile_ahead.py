@@ -56,6 +56,22 @@ def test_a_warm_cache_starts_no_helper():
         ahead.wait("link")
 
 
+def test_the_cache_check_finds_the_index_numba_writes():
+    """compile_ahead finds a level's cached step kernel without importing numba: the folder and
+    file name it looks for are where numba keeps the index (a numba that names them otherwise
+    fails here, instead of starting a helper on every warm run)."""
+    import os
+
+    from sitl import kernel, propulsion
+    airframe = load_airframe(resolve_airframe_path("quad_x"))
+    Plant(airframe, fidelity="first_order").warm_up()
+    index = kernel.PLANT_STEPS[propulsion.LEVELS["first_order"]]._cache._cache_file._index_path
+    assert os.path.exists(index)
+    assert os.path.dirname(index) == compile_ahead.step_cache_folder()
+    assert compile_ahead.step_is_cached("first_order")
+    assert not compile_ahead.step_is_cached("no_such_level")
+
+
 def test_idle_cores_is_a_share_of_the_machine():
     import os
     assert 0.0 <= compile_ahead.idle_cores(0.05) <= (os.cpu_count() or 1)
