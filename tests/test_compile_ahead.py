@@ -70,6 +70,7 @@ def test_the_cache_check_finds_the_index_numba_writes():
     assert os.path.dirname(index) == compile_ahead.step_cache_folder()
     assert compile_ahead.step_is_cached("first_order")
     assert not compile_ahead.step_is_cached("no_such_level")
+    assert compile_ahead.FIDELITIES == tuple(propulsion.LEVELS)
 
 
 def test_idle_cores_is_a_share_of_the_machine():
