@@ -69,7 +69,7 @@ _CLOSE = _ascii('}\n')
 _CLOSE_VECTOR = _ascii(']')
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _put(out, pos, text):
     for i in range(text.size):
         out[pos + i] = text[i]
@@ -90,7 +90,7 @@ def _put_uint(out, pos, value):
     return pos + n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _put_fraction(out, pos, frac, digits):
     """'.' and frac as ``digits`` digits, trailing zeros dropped down to one digit."""
     out[pos] = 46
@@ -149,7 +149,7 @@ def put_fixed9(out, pos, v):
     return _put_fraction(out, pos, frac, 9)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _put_vector(out, pos, rec, start, n):
     for i in range(n):
         if i:

@@ -403,7 +403,9 @@ def compile_codec(airframe: Airframe, rx_payload=None, rx_controls=None, enc: En
     enc = Encoder() if enc is None else enc
     origin = np.zeros(3) if origin is None else origin
     frame = mavlink.MAVLink_hil_actuator_controls_message(1, [0.0] * 16, 0, 1).pack(mavlink.MAVLink(None))
-    px4_wire.decode_actuator_controls(np.frombuffer(frame, np.uint8), 0, len(frame), rx_payload, rx_controls)
+    # a writable buffer, as the serving run's receive buffer is: one signature of the decoder, not two
+    px4_wire.decode_actuator_controls(np.frombuffer(bytearray(frame), np.uint8), 0, len(frame), rx_payload,
+                                      rx_controls)
     ActuatorMap(airframe).decode(rx_controls, MODE_ARMED)
     enc.hil_sensor_into(0, 1, SensorSample(1, np.zeros(12), HAS_ACCEL | HAS_GYRO | HAS_MAG | HAS_BARO))
     v = np.zeros(3)
@@ -858,7 +860,7 @@ class Px4Link:
         """Decode the whole, valid, unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames at the start of
         data (after start-up PX4 sends nothing else) with the compiled decoder; return how many bytes
         they took. Anything else (other messages, a partial or corrupt frame) is left to pymavlink."""
-        buf = np.frombuffer(data, np.uint8)
+        buf = np.frombuffer(bytearray(data), np.uint8)     # writable: the decoder's one signature (compile_codec)
         pos, n = 0, len(data)
         while pos < n:
             end, time_usec, mode, flags = px4_wire.decode_actuator_controls(buf, pos, n, self._rx_payload,

@@ -174,7 +174,7 @@ def set_sensor_records(records, sensor_params, sensor_state):
 def _answers_newest(rx, n, io, wire):
     """Step 1 of the module docstring: whether rx[:n] holds only whole, valid HIL_ACTUATOR_CONTROLS
     frames that the link would adopt, the last answering the newest HIL_SENSOR."""
-    pos = 0
+    pos = np.int64(0)               # not 0: a literal start compiles the decoder once more (px4_wire)
     sent, answered = io[X_SENT_US], io[X_ANSWERED_US]
     while pos < n:
         end, time_usec, mode, flags = decode_actuator_controls(rx, pos, n, wire.rx_payload, wire.controls)
@@ -195,7 +195,7 @@ def _exchange(step_kernel, n, records):
     rx = wire.rx
     if not _answers_newest(rx, n, io, wire):
         return FALL_BACK
-    pos, frames, bad, time_usec, mode = 0, 0, 0, 0, 0
+    pos, frames, bad, time_usec, mode = np.int64(0), 0, 0, 0, 0
     while pos < n:
         pos, time_usec, mode, flags = decode_actuator_controls(rx, pos, n, wire.rx_payload, wire.controls)
         bad += map_actuators(wire.controls, (mode & MODE_ARMED) != 0, actuators.motor_channels,

@@ -50,7 +50,7 @@ def frame_buffer(frames: int) -> np.ndarray:
     return np.zeros(frames * MAX_FRAME_LEN, np.uint8)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def crc16(buf, start, end, crc):
     """CRC-16/MCRF4XX (MAVLink's x25) of buf[start:end], continuing from crc."""
     for i in range(start, end):
@@ -60,14 +60,14 @@ def crc16(buf, start, end, crc):
     return crc
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _crc_extra(crc, extra):
     tmp = (extra ^ (crc & 0xFF)) & 0xFF
     tmp = (tmp ^ (tmp << 4)) & 0xFF
     return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def write_frame(out, pos, payload, length, seq, sysid, compid, msgid, crc_extra):
     """Frame payload[:length] (trailing zeros dropped) at out[pos:]; returns the end position."""
     while length > 1 and payload[length - 1] == 0:
@@ -91,7 +91,7 @@ def write_frame(out, pos, payload, length, seq, sysid, compid, msgid, crc_extra)
     return end + 2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clamp_round(value, lo, hi):
     r = np.rint(value)                            # half to even, as Python's round()
     if not r >= lo:                               # also NaN -> lo (never a wrapped integer)
@@ -250,7 +250,10 @@ def frames_from_plant(out, payload, seq, sysid, compid, plant_time_us, time_usec
     if not readings_finite(inputs, sensor_state, result):
         return -1
     state = SensorState(*sensor_state)
-    end = encode_hil_sensor(out, 0, payload, seq & 0xFF, sysid, compid, time_usec, state.values, result & 0xF)
+    # np.int64(0), not 0: a literal would compile encode_hil_sensor a second time, for Literal[int](0),
+    # beside the int64 signature that compile_codec and the Python path compile
+    end = encode_hil_sensor(out, np.int64(0), payload, seq & 0xFF, sysid, compid, time_usec, state.values,
+                            result & 0xF)
     seq += 1
     if result & HAS_FIX:
         end = encode_hil_gps(out, end, payload, seq & 0xFF, sysid, compid,

@@ -65,7 +65,7 @@ def quaternion_multiply(a, b) -> np.ndarray:
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def specific_force_frd(x, accel_ned, gravity, out, at):
     """out[at:at+3] = R^T (a - g), what an ideal accelerometer reads, with R the body->NED matrix
     (dcm_body_to_ned) of the quaternion x[6:10] of a rigid state (rigid_body.py layout) as it is,
@@ -82,7 +82,7 @@ def specific_force_frd(x, accel_ned, gravity, out, at):
         + (w * w - qx * qx - qy * qy + qz * qz) * a2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def unit_quaternion(x, out, at):
     """out[at:at+4] = the quaternion x[6:10] of a rigid state divided by its norm."""
     w, qx, qy, qz = x[6], x[7], x[8], x[9]

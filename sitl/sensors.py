@@ -215,7 +215,7 @@ def gauss_markov_coefficients(state, dt_s):
     state[GM_SIGMA_W] = state[GM_DENSITY] / math.sqrt(dt_s)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gauss_markov_read(true_value, rows, row, state, scale, offset, full_scale, out, at):
     """One 3-axis reading: out[at:at+3] = true + scale (b + b0 + sigma_w w) + offset, saturated at
     +-full_scale (NaN stays NaN: the links refuse it), after the bias step b <- phi b + sigma_b w'
@@ -481,7 +481,7 @@ def _next_due(due_us, interval_us, t_us):
     return t_us + interval_us if due_us + interval_us <= t_us else due_us + interval_us
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _noisy(state, stream, dt_s, true_value, fault, full_scale, at):
     """One reading of a Gauss-Markov sensor into state.values[at:at+3], drawing the stream's next row."""
     process = state.noise[stream]

@@ -107,3 +107,38 @@ print(before, [len(f.signatures) for f in fs])
 link.close()
 """
     assert _probe(probe) == "[1, 1, 1, 1] [1, 1, 1, 1]"
+
+
+def test_a_cold_compile_of_the_links_compiles_each_function_once(tmp_path):
+    """numba compiles a function again for every literal constant a compiled caller passes it
+    (``f(out, 0)`` gives f a Literal[int](0) signature beside its int64 one): the links' helpers
+    that take constants are inlined (inline="always") and their callers pass non-literal starts,
+    and the PX4 decoder sees writable buffers only. With an empty cache, building both links (the
+    sensors, the frame codec, frames_from_plant, the JSON writers) leaves every function of the
+    links' modules with one signature, none of them literal: each compiled once (a cold first run
+    spent about 2.5 s of CPU on the copies)."""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    code = """
+import sys
+from numba.core.registry import CPUDispatcher
+from mavlink_bridge.ardupilot_json import ArduPilotJsonLink
+from mavlink_bridge.px4 import Px4Link
+from sitl.airframe import load_airframe, resolve_airframe_path
+airframe = load_airframe(resolve_airframe_path('tricopter'))
+Px4Link(airframe, port=0, log=lambda s: None).close()
+ArduPilotJsonLink(airframe, port=0).close()
+modules = ('mavlink_bridge.px4_wire', 'mavlink_bridge.ardupilot_wire', 'sitl.sensors', 'sitl.rotations')
+for name in modules:
+    for fname, f in vars(sys.modules[name]).items():
+        if isinstance(f, CPUDispatcher) and f.__module__ == name and (len(f.signatures) > 1 or
+                                                                      any('Literal' in str(s) for s in f.signatures)):
+            print(name, fname, f.signatures)
+print('checked', sum(len(f.signatures) for name in modules for f in vars(sys.modules[name]).values()
+                     if isinstance(f, CPUDispatcher) and f.__module__ == name))
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert lines[-1].startswith("checked") and int(lines[-1].split()[1]) >= 8, lines
+    assert lines[:-1] == []
