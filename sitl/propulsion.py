@@ -338,60 +338,71 @@ def _first_order(drive_state, battery_state, command, load_coef, dt, p, battery_
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _ramp_response(y0, a0, a1, r, tau, t, ex):
-    """y(t), its integral and the integral of t y(t) for L dy/dt = a0 + a1 t - R y, y(0) = y0.
+def _ramp_solution(y0, a0, a1, inv_r, tau):
+    """(p0, q, c) of y(t) = p0 + q t + c exp(-t / tau), the solution of L dy/dt = a0 + a1 t - R y
+    from y(0) = y0: q = a1 / R, p0 = (a0 - a1 tau) / R, c = y0 - p0 (inv_r = 1 / R, tau = L / R).
+    Its slope is dy/dt = q - (c / tau) exp(-t / tau), the same as (a0 + a1 t - R y) / L."""
+    q = a1 * inv_r
+    p0 = (a0 - a1 * tau) * inv_r
+    return p0, q, y0 - p0
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _ramp_response(p0, q, c, tau, t, ex):
+    """y(t), its integral and the integral of t y(t) for the solution (p0, q, c) of _ramp_solution.
 
     ex = exp(-t / tau), computed once by the caller for the phases that share t.
     """
-    q = a1 / r
-    p0 = (a0 - a1 * tau) / r
-    c = y0 - p0
     y = p0 + q * t + c * ex
     integral = p0 * t + 0.5 * q * t * t + c * tau * (1.0 - ex)
-    t_integral = 0.5 * p0 * t * t + q * t ** 3 / 3.0 + c * tau * (tau - (t + tau) * ex)
+    t_integral = 0.5 * p0 * t * t + q * t * t * t / 3.0 + c * tau * (tau - (t + tau) * ex)
     return y, integral, t_integral
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s):
+def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s, inv_r, tau, inv_tau, inv_ts):
     """One commutation from current i0 (see sector_average).
 
     Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t, common
     C + beta t (A = rate_out, C = rate_common, beta = 2 E / T_s the slope of the outgoing phase's
     back-EMF ramp). Returns (duration t_c, common current after it, integral of the torque current
-    common - (t / T_s) outgoing, integral of sum i^2).
+    common - (t / T_s) outgoing, integral of sum i^2, exp(-t_c / tau)). inv_r = 1 / R_ph, tau =
+    L_ph / R_ph, inv_tau = 1 / tau, inv_ts = 1 / T_s: the caller's, shared by its two commutations.
     """
-    tau = l_ph / r_ph
     a0 = -rate_out / 3.0
     a1 = 2.0 * beta / 3.0
+    p_out, q_out, c_out = _ramp_solution(i0, a0, a1, inv_r, tau)
     # duration: the outgoing current reaches zero (Newton from the linear estimate)
     t_c = min(3.0 * l_ph * i0 / rate_out, t_s)
     for _ in range(2):
-        ex = math.exp(-t_c / tau)
-        y = _ramp_response(i0, a0, a1, r_ph, tau, t_c, ex)[0]
-        dy = (a0 + a1 * t_c - r_ph * y) / l_ph
+        ex = math.exp(-t_c * inv_tau)
+        y = p_out + q_out * t_c + c_out * ex
+        dy = q_out - c_out * inv_tau * ex
         if dy >= 0.0:
             t_c = t_s
             break
         t_c = min(max(t_c - y / dy, 0.0), t_s)
-    ex = math.exp(-t_c / tau)
-    t_out = _ramp_response(i0, a0, a1, r_ph, tau, t_c, ex)[2]
-    i1, common, _t = _ramp_response(i0, rate_common / 3.0, beta / 3.0, r_ph, tau, t_c, ex)
+    ex = math.exp(-t_c * inv_tau)
+    t_out = _ramp_response(p_out, q_out, c_out, tau, t_c, ex)[2]
+    i1, common, _t = _ramp_response(*_ramp_solution(i0, rate_common / 3.0, beta / 3.0, inv_r, tau), tau, t_c, ex)
     i1 = max(i1, 0.0)
-    torque_int = common - t_out / t_s
+    torque_int = common - t_out * inv_ts
     # outgoing i0 -> 0, common i0 -> i1, incoming 0 -> i1, taken linear for the copper loss
     square_int = t_c * (i0 * i0 + (i0 * i0 + i0 * i1 + i1 * i1) + i1 * i1) / 3.0
-    return t_c, i1, torque_int, square_int
+    return t_c, i1, torque_int, square_int, ex
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _recovery(i1, u, r_line, tau, t_r):
-    """Line current after t_r from i1 under u, its integral and the integral of its square."""
+def _recovery(i1, i_inf, tau, t_r, a):
+    """Line current after t_r from i1 towards i_inf = u / R_line, its integral and the integral of
+    its square; a = exp(-t_r / tau). (bldc_motor's exponential_current, mean_current times t_r and
+    square_integral, with u / R_line divided once by the caller for both sectors.)"""
     if t_r <= 0.0:
         return i1, 0.0, 0.0
-    a = math.exp(-t_r / tau)
-    return (exponential_current(i1, u, r_line, a), mean_current(i1, u, r_line, a, tau, t_r) * t_r,
-            square_integral(i1, u, r_line, a, tau, t_r))
+    d = i1 - i_inf
+    decayed = tau * (1.0 - a)
+    return (i_inf + d * a, i_inf * t_r + d * decayed,
+            i_inf * i_inf * t_r + 2.0 * i_inf * d * decayed + d * d * 0.5 * tau * (1.0 - a * a))
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
@@ -410,12 +421,19 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
     iteration of the two-sector map from i_start (<= 0: from the DC equivalent), at most max_iter
     times. Returns (mean torque current i_T, M_e = 2 k_e i_T; mean of sum i_x^2, the copper loss
     over R_ph; the periodic state). Only for motoring (d V > 2 E); the caller handles the rest.
+
+    The recovery's decay exp(-(T_s - t_c) / tau) is exp(-T_s / tau) / exp(-t_c / tau): one exp per
+    call for the two sectors, and the commutation's exp(-t_c / tau) is already there.
     """
-    tau = l_ph / r_ph
+    inv_r = 1.0 / r_ph
+    tau = l_ph * inv_r
+    inv_tau = r_ph / l_ph
+    inv_ts = 1.0 / t_s
     u = duty * v_dd - 2.0 * e
-    r_line = 2.0 * r_ph
-    beta = 2.0 * e / t_s
-    i0 = i_start if i_start > 0.0 else u / r_line
+    i_inf = 0.5 * u * inv_r
+    beta = 2.0 * e * inv_ts
+    sector_decay = math.exp(-t_s * inv_tau)
+    i0 = i_start if i_start > 0.0 else i_inf
     torque_int = 0.0
     square_int = 0.0
     for _ in range(max_iter):
@@ -424,19 +442,20 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
         start = i0
         for kind in range(2):
             if kind == 0:
-                t_c, i1, qt, q2 = _commutation(i0, duty * v_dd + 2.0 * e, duty * v_dd - 4.0 * e, beta, r_ph, l_ph,
-                                               t_s)
+                t_c, i1, qt, q2, ex = _commutation(i0, duty * v_dd + 2.0 * e, duty * v_dd - 4.0 * e, beta, r_ph,
+                                                   l_ph, t_s, inv_r, tau, inv_tau, inv_ts)
             else:
-                t_c, i1, qt, q2 = _commutation(i0, (2.0 - duty) * v_dd + 2.0 * e,
-                                               (2.0 * duty - 1.0) * v_dd - 4.0 * e, beta, r_ph, l_ph, t_s)
+                t_c, i1, qt, q2, ex = _commutation(i0, (2.0 - duty) * v_dd + 2.0 * e,
+                                                   (2.0 * duty - 1.0) * v_dd - 4.0 * e, beta, r_ph, l_ph, t_s,
+                                                   inv_r, tau, inv_tau, inv_ts)
             torque_int += qt
             square_int += q2
-            i0, q, q_sq = _recovery(i1, u, r_line, tau, t_s - t_c)
+            i0, q, q_sq = _recovery(i1, i_inf, tau, t_s - t_c, sector_decay / ex)
             torque_int += q
             square_int += 2.0 * q_sq
         if abs(i0 - start) <= 1e-7 * (abs(start) + 1e-9):
             break
-    return torque_int / (2.0 * t_s), square_int / (2.0 * t_s), i0
+    return torque_int * (0.5 * inv_ts), square_int * (0.5 * inv_ts), i0
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=False)   # a fault's path: explicit, or it inherits it
@@ -445,17 +464,18 @@ def _decay(i0, a0, a1, r_ph, l_ph, t_max):
     until it reaches zero (Newton from the linear estimate; at most t_max). Returns (duration,
     integral of i, integral of t i, integral of i^2 taken linear)."""
     tau = l_ph / r_ph
+    p0, q, c = _ramp_solution(i0, a0, a1, 1.0 / r_ph, tau)
     rate = r_ph * i0 - a0
     t_d = min(l_ph * i0 / rate, t_max) if rate > 0.0 else t_max
     for _ in range(3):
         ex = math.exp(-t_d / tau)
-        y = _ramp_response(i0, a0, a1, r_ph, tau, t_d, ex)[0]
+        y = _ramp_response(p0, q, c, tau, t_d, ex)[0]
         dy = (a0 + a1 * t_d - r_ph * y) / l_ph
         if dy >= 0.0:
             t_d = t_max
             break
         t_d = min(max(t_d - y / dy, 0.0), t_max)
-    _y, integral, t_integral = _ramp_response(i0, a0, a1, r_ph, tau, t_d, math.exp(-t_d / tau))
+    _y, integral, t_integral = _ramp_response(p0, q, c, tau, t_d, math.exp(-t_d / tau))
     return t_d, integral, t_integral, t_d * i0 * i0 / 3.0
 
 
