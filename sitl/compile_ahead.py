@@ -136,7 +136,7 @@ def _compile_propulsion(airframe, fidelity: str) -> None:
     advance = propulsion.advance_averaged if level == propulsion.AVERAGED else propulsion.advance_switching
     advance(propulsion.initial_drive_state(model), propulsion.initial_battery_state(model), np.zeros(n),
             np.zeros(n), 1e-4, model.drive_params, model.battery_params, model.table, np.zeros(2 * n + 4))
-    propulsion.sector_average(0.5, 16.0, 1.0, 0.1, 1e-4, 1e-3, 0.0, 200)
+    propulsion.sector_average(0.5, 16.0, 1.0, 0.1, 1e-4, 1e-3, 0.0, 0.0, 200)
 
 
 def _compile_link(airframe, fidelity: str, link: str) -> None:

@@ -37,9 +37,10 @@ The aerodynamic load enters as ``load_coef``: shaft torque M_S = load_coef * w^2
 Arrays shared with the kernel:
 - drive_state[n_rotors, DRIVE_STATE_SIZE]: column W the rotor speed (rad/s, >= 0), then the phase
   currents (A; the averaged level keeps its mean torque current in IA and its periodic sector
-  state in IC), electrical angle, ESC duty, and energy meters (J): copper loss (with the PWM
-  ripple loss), friction, shaft (aerodynamic) work, energy drawn by the ESC, of which its own
-  quiescent draw (E_ESC); then the ESC's sync state (SYNC_LOST 0/1, its angle estimate EST_THETA
+  state, the line current before the high-side and before the low-side commutation, in IC and
+  IB), electrical angle, ESC duty, and energy meters (J): copper loss (with the PWM ripple loss),
+  friction, shaft (aerodynamic) work, energy drawn by the ESC, of which its own quiescent draw
+  (E_ESC); then the ESC's sync state (SYNC_LOST 0/1, its angle estimate EST_THETA
   and commutation rate EST_RATE while desynchronised).
 - battery_state[BATTERY_STATE_SIZE]: see battery.py.
 - out[2 n_rotors + 4]: out[:n] mean rotor acceleration (rad/s^2); out[n] battery terminal voltage
@@ -85,6 +86,9 @@ DESYNC_LEVELS = (FIRST_ORDER, AVERAGED, SWITCHING)
 # motor cannot follow a field at twice its speed: the field slips past the rotor.
 DESYNC_LEAD_RAD = math.pi / 6.0
 DESYNC_RATE_FACTOR = 2.0
+# averaged: sector_average carries its low-side sector over to a new start to first order while the
+# shift is at most this fraction of the current (the error goes with its square); beyond, it recomputes
+CARRY_OVER = 0.02
 
 
 class DriveChain(NamedTuple):
@@ -258,11 +262,11 @@ def steady_throttle(model: PropulsionModel, airframe, rotor_speed_rad_s, shaft_t
             t_s = math.pi / (3.0 * p[r, POLE_PAIRS] * w[r])
 
             def excess(d, r=r, e=e, t_s=t_s, need=need):
-                return 2.0 * p[r, KE] * sector_average(d, v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 200)[0] - need
+                return 2.0 * p[r, KE] * sector_average(d, v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 0.0, 200)[0] - need
 
             low = 2.0 * e / v * (1.0 + 1e-9)
             duty[r] = brentq(excess, low, max(3.0, 2.0 * low), xtol=1e-12)
-            i_t, sq, _ = sector_average(duty[r], v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 200)
+            i_t, sq = sector_average(duty[r], v, e, p[r, R_PH], p[r, L_PH], t_s, 0.0, 0.0, 200)[:2]
             total += (p[r, R_PH] * sq + 2.0 * e * i_t + pwm_ripple_loss(min(duty[r], 1.0), v, p[r, RIPPLE])) / v \
                 + p[r, QUIESCENT]
         v_new = e_oc - rs * total
@@ -360,36 +364,71 @@ def _ramp_response(p0, q, c, tau, t, ex):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _commutation(i0, rate_out, rate_common, beta, r_ph, l_ph, t_s, inv_r, tau, inv_tau, inv_ts):
-    """One commutation from current i0 (see sector_average).
+def _outgoing(i0, rate_out, sector):
+    """The outgoing current of a commutation from i0, L_ph dy/dt = -A / 3 + (2 beta / 3) t - R_ph y
+    (A = rate_out, beta = 2 E / T_s the slope of its back-EMF ramp): its solution (p0, q, c)
+    (_ramp_solution) and the linear estimate of its zero, L_ph i0 / (A / 3) (at most T_s).
+    sector: sector_average's constants (inv_r, tau, inv_tau, inv_ts, beta, sector_decay, i_inf,
+    l_ph, t_s)."""
+    inv_r, tau, _inv_tau, _inv_ts, beta, _sector_decay, _i_inf, l_ph, t_s = sector
+    p0, q, c = _ramp_solution(i0, -rate_out / 3.0, 2.0 * beta / 3.0, inv_r, tau)
+    return p0, q, c, min(i0 * (3.0 * l_ph / rate_out), t_s)
 
-    Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t, common
-    C + beta t (A = rate_out, C = rate_common, beta = 2 E / T_s the slope of the outgoing phase's
-    back-EMF ramp). Returns (duration t_c, common current after it, integral of the torque current
-    common - (t / T_s) outgoing, integral of sum i^2, exp(-t_c / tau)). inv_r = 1 / R_ph, tau =
-    L_ph / R_ph, inv_tau = 1 / tau, inv_ts = 1 / T_s: the caller's, shared by its two commutations.
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _newton_step(t, p0, q, c, inv_tau, t_max, settled):
+    """One Newton step towards the zero of y(t) = p0 + q t + c exp(-t / tau) (_ramp_solution), kept
+    within [0, t_max]; settled: y no longer falls (t = t_max from then on). Without a branch, so that
+    the two commutations' steps interleave (sector_average). Returns (t, settled)."""
+    ex = math.exp(-t * inv_tau)
+    y = p0 + q * t + c * ex
+    dy = q - c * inv_tau * ex
+    settled = settled or dy >= 0.0
+    return (t_max if settled else min(max(t - y / dy, 0.0), t_max)), settled
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _sector_end(i0, t_c, rate_common, p_out, q_out, c_out, sector):
+    """A sector from line current i0: its commutation, of duration t_c, and the recovery after it.
+
+    Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t (its solution
+    (p_out, q_out, c_out), _outgoing), common C + beta t (C = rate_common). Then the line recovers
+    towards i_inf = u / R_line for T_s - t_c; its decay exp(-(T_s - t_c) / tau) is sector_decay =
+    exp(-T_s / tau) over exp(-t_c / tau) (one exp for both sectors). Returns (line current at the
+    end of the sector, integral of the torque current (common - (t / T_s) outgoing, then the line
+    current), integral of sum i^2) and their derivatives with respect to i0.
+
+    The derivatives (for sector_average): with ex = exp(-t_c / tau), i0 enters both currents as
+    (i0 - p) ex, so at fixed t d/d i0 of the currents is ex, of their integral tau (1 - ex), of the
+    outgoing's integral of t y tau (tau - (t_c + tau) ex). The outgoing current's zero moves by
+    dt_c/d i0 = -ex / (its slope) (0 where t_c is held at 0 or T_s), which adds the integrands at
+    t_c (the common current i1; t y = 0) and moves the recovery, whose integrals lose their ends
+    (the end current, its square) and whose decay a = exp(-(T_s - t_c) / tau) grows by a / tau.
     """
-    a0 = -rate_out / 3.0
-    a1 = 2.0 * beta / 3.0
-    p_out, q_out, c_out = _ramp_solution(i0, a0, a1, inv_r, tau)
-    # duration: the outgoing current reaches zero (Newton from the linear estimate)
-    t_c = min(3.0 * l_ph * i0 / rate_out, t_s)
-    for _ in range(2):
-        ex = math.exp(-t_c * inv_tau)
-        y = p_out + q_out * t_c + c_out * ex
-        dy = q_out - c_out * inv_tau * ex
-        if dy >= 0.0:
-            t_c = t_s
-            break
-        t_c = min(max(t_c - y / dy, 0.0), t_s)
+    inv_r, tau, inv_tau, inv_ts, beta, sector_decay, i_inf, _l_ph, t_s = sector
     ex = math.exp(-t_c * inv_tau)
     t_out = _ramp_response(p_out, q_out, c_out, tau, t_c, ex)[2]
-    i1, common, _t = _ramp_response(*_ramp_solution(i0, rate_common / 3.0, beta / 3.0, inv_r, tau), tau, t_c, ex)
+    p_common, q_common, c_common = _ramp_solution(i0, rate_common / 3.0, beta / 3.0, inv_r, tau)
+    i1, common, _t = _ramp_response(p_common, q_common, c_common, tau, t_c, ex)
+    dt_c = -ex / (q_out - c_out * inv_tau * ex) if 0.0 < t_c < t_s else 0.0
+    di1 = ex + (q_common - c_common * inv_tau * ex) * dt_c if i1 > 0.0 else 0.0
+    d_commutation = tau * (1.0 - ex) + i1 * dt_c - tau * (tau - (t_c + tau) * ex) * inv_ts
     i1 = max(i1, 0.0)
-    torque_int = common - t_out * inv_ts
     # outgoing i0 -> 0, common i0 -> i1, incoming 0 -> i1, taken linear for the copper loss
     square_int = t_c * (i0 * i0 + (i0 * i0 + i0 * i1 + i1 * i1) + i1 * i1) / 3.0
-    return t_c, i1, torque_int, square_int, ex
+    d_square = (dt_c * (2.0 * i0 * i0 + i0 * i1 + 2.0 * i1 * i1) + t_c * (4.0 * i0 + i1 + (i0 + 4.0 * i1) * di1)) / 3.0
+    t_r = t_s - t_c
+    a = sector_decay / ex
+    i_end, line, line_sq = _recovery(i1, i_inf, tau, t_r, a)
+    if t_r > 0.0:
+        d = i1 - i_inf
+        di_end = a * (di1 + d * inv_tau * dt_c)
+        d_line = tau * (1.0 - a) * di1 - i_end * dt_c
+        d_line_sq = (2.0 * i_inf * tau * (1.0 - a) + d * tau * (1.0 - a * a)) * di1 - i_end * i_end * dt_c
+    else:
+        di_end, d_line, d_line_sq = di1, 0.0, 0.0
+    return (i_end, common - t_out * inv_ts + line, square_int + 2.0 * line_sq,
+            di_end, d_commutation + d_line, d_square + 2.0 * d_line_sq)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
@@ -406,56 +445,80 @@ def _recovery(i1, i_inf, tau, t_r, a):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, i_start, max_iter):
+def _sector(i0, rate_out, rate_common, sector):
+    """A sector from i0 on its own (_outgoing, two _newton_step, _sector_end); values only."""
+    _inv_r, _tau, inv_tau, _inv_ts, _beta, _sector_decay, _i_inf, _l_ph, t_s = sector
+    p0, q, c, t_c = _outgoing(i0, rate_out, sector)
+    settled = False
+    for _ in range(2):
+        t_c, settled = _newton_step(t_c, p0, q, c, inv_tau, t_s, settled)
+    return _sector_end(i0, t_c, rate_common, p0, q, c, sector)[:3]
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, start_high, start_low, max_iter):
     """Periodic steady state of the 120-degree drive over two sectors (averaged level).
 
     e = k_e w the back-EMF plateau, t_s = pi / (3 w_e) the sector period. Each sector begins with
     a commutation: the outgoing phase's current decays through a diode while the incoming one
-    builds up (solved per phase with R, _commutation);
+    builds up (solved per phase with R: the outgoing current's zero by Newton from the linear
+    estimate, _outgoing and _newton_step; the currents, _sector_end);
     Kirchhoff on the star gives (derivation in docs/electrical.md), per unit 1 / (3 L_ph), at the
     start of the commutation (the outgoing back-EMF then leaves its plateau, slope 2 E / T_s):
       high-side commutation: outgoing decays at d V + 2 E, common phase changes at d V - 4 E;
       low-side commutation:  outgoing decays at (2 - d) V + 2 E, common changes at (2d - 1) V - 4 E.
     The rest of the sector is the DC-equivalent line, 2 L_ph di/dt = d V - 2 E - 2 R_ph i.
-    The periodic state (the current before the high-side commutation) is found by fixed-point
-    iteration of the two-sector map from i_start (<= 0: from the DC equivalent), at most max_iter
-    times. Returns (mean torque current i_T, M_e = 2 k_e i_T; mean of sum i_x^2, the copper loss
-    over R_ph; the periodic state). Only for motoring (d V > 2 E); the caller handles the rest.
+    The periodic state (the line current before the high-side commutation) is found by fixed-point
+    iteration of the two-sector map from start_high (<= 0: from the DC equivalent), at most
+    max_iter times; start_low is the line current before the low-side commutation that came with
+    it (<= 0: the DC equivalent). Returns (mean torque current i_T, M_e = 2 k_e i_T; mean of sum
+    i_x^2, the copper loss over R_ph; the periodic state before the high-side and the low-side
+    commutation). Only for motoring (d V > 2 E); the caller handles the rest.
 
-    The recovery's decay exp(-(T_s - t_c) / tau) is exp(-T_s / tau) / exp(-t_c / tau): one exp per
-    call for the two sectors, and the commutation's exp(-t_c / tau) is already there.
+    The low-side sector starts where the high-side one ends. So that the two chains of dependent
+    exp and divisions run side by side (the CPU overlaps them), it is computed from start_low (the
+    last iteration's, or sub-step's, end of the high-side sector) and carried over to the new
+    start to first order with its derivatives (_sector_end): the same map as the sectors in turn
+    up to the square of the shift, which is held below CARRY_OVER of the current (beyond it, after
+    a step of the duty, the low-side sector is computed again from the new start).
     """
     inv_r = 1.0 / r_ph
-    tau = l_ph * inv_r
-    inv_tau = r_ph / l_ph
     inv_ts = 1.0 / t_s
     u = duty * v_dd - 2.0 * e
     i_inf = 0.5 * u * inv_r
-    beta = 2.0 * e * inv_ts
-    sector_decay = math.exp(-t_s * inv_tau)
-    i0 = i_start if i_start > 0.0 else i_inf
+    inv_tau = r_ph / l_ph
+    sector = (inv_r, l_ph * inv_r, inv_tau, inv_ts, 2.0 * e * inv_ts, math.exp(-t_s * inv_tau), i_inf, l_ph, t_s)
+    out_high, common_high = duty * v_dd + 2.0 * e, duty * v_dd - 4.0 * e
+    out_low, common_low = (2.0 - duty) * v_dd + 2.0 * e, (2.0 * duty - 1.0) * v_dd - 4.0 * e
+    high = start_high if start_high > 0.0 else i_inf
+    low = start_low if start_low > 0.0 else i_inf
     torque_int = 0.0
     square_int = 0.0
     for _ in range(max_iter):
-        torque_int = 0.0
-        square_int = 0.0
-        start = i0
-        for kind in range(2):
-            if kind == 0:
-                t_c, i1, qt, q2, ex = _commutation(i0, duty * v_dd + 2.0 * e, duty * v_dd - 4.0 * e, beta, r_ph,
-                                                   l_ph, t_s, inv_r, tau, inv_tau, inv_ts)
-            else:
-                t_c, i1, qt, q2, ex = _commutation(i0, (2.0 - duty) * v_dd + 2.0 * e,
-                                                   (2.0 * duty - 1.0) * v_dd - 4.0 * e, beta, r_ph, l_ph, t_s,
-                                                   inv_r, tau, inv_tau, inv_ts)
-            torque_int += qt
-            square_int += q2
-            i0, q, q_sq = _recovery(i1, i_inf, tau, t_s - t_c, sector_decay / ex)
-            torque_int += q
-            square_int += 2.0 * q_sq
-        if abs(i0 - start) <= 1e-7 * (abs(start) + 1e-9):
+        p_high, q_high, c_high, t_high = _outgoing(high, out_high, sector)
+        p_low, q_low, c_low, t_low = _outgoing(low, out_low, sector)
+        settled_high = settled_low = False
+        for _step in range(2):
+            t_high, settled_high = _newton_step(t_high, p_high, q_high, c_high, inv_tau, t_s, settled_high)
+            t_low, settled_low = _newton_step(t_low, p_low, q_low, c_low, inv_tau, t_s, settled_low)
+        end_high, torque_high, square_high = _sector_end(high, t_high, common_high, p_high, q_high, c_high,
+                                                         sector)[:3]
+        shift = end_high - low
+        if abs(shift) <= CARRY_OVER * low:
+            end_low, torque_low, square_low, d_end, d_torque, d_square = _sector_end(low, t_low, common_low, p_low,
+                                                                                   q_low, c_low, sector)
+            end_low += d_end * shift
+            torque_low += d_torque * shift
+            square_low += d_square * shift
+        else:
+            end_low, torque_low, square_low = _sector(end_high, out_low, common_low, sector)
+        torque_int = torque_high + torque_low
+        square_int = square_high + square_low
+        start = high
+        high, low = end_low, end_high
+        if abs(high - start) <= 1e-7 * (abs(start) + 1e-9):
             break
-    return torque_int * (0.5 * inv_ts), square_int * (0.5 * inv_ts), i0
+    return torque_int * (0.5 * inv_ts), square_int * (0.5 * inv_ts), high, low
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=False)   # a fault's path: explicit, or it inherits it
@@ -506,8 +569,9 @@ def open_phase_average(duty, v_dd, e, r_ph, l_ph, t_s):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
-    """Sector-mean (torque current, DC current, copper loss, periodic state) of one motor.
+def _averaged_drive(on, duty, v_dd, w, p, start_high, start_low, est_rate):
+    """Sector-mean (torque current, DC current, copper loss, periodic state high, low) of one motor;
+    the periodic state (sector_average) is warm-started from (start_high, start_low).
 
     Faults (derivations in docs/electrical.md section 8): an open phase conducts in two sectors of
     six (open_phase_average). A desynchronised ESC (est_rate >= 0: it commutates at that
@@ -533,18 +597,19 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
         if not on or duty <= 0.0:
             applied = 0.0
         elif est_rate > 0.0:
-            applied = r_ph * sector_average(duty, v_dd, 0.0, r_ph, p[L_PH], math.pi / (3.0 * est_rate), 0.0, 50)[1]
+            applied = r_ph * sector_average(duty, v_dd, 0.0, r_ph, p[L_PH], math.pi / (3.0 * est_rate), 0.0, 0.0,
+                                            50)[1]
         else:
             applied = r_ph * 2.0 * (duty * v_dd / (2.0 * r_ph)) ** 2   # commutation stopped: one sector held
         applied *= share
-        return i_t, applied / v_dd if v_dd > 0.0 else 0.0, applied + brake, 0.0
+        return i_t, applied / v_dd if v_dd > 0.0 else 0.0, applied + brake, 0.0, 0.0
     if on:
         u = duty * v_dd - 2.0 * e
     elif 2.0 * e > v_dd:
         u = v_dd - 2.0 * e   # all switches open: the diodes rectify the back-EMF into the bus
     else:
-        return 0.0, 0.0, 0.0, 0.0
-    peak = 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    high = low = 0.0
     if cut and on and u > 0.0 and w > 0.0:
         i_t, sq = open_phase_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w))
     elif cut:
@@ -553,8 +618,8 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
         sq = 2.0 * i_t * i_t * 3.0
     elif on and u > 0.0 and w > 0.0:
         # warm-started: one map iteration per sub-step tracks the periodic state
-        i_t, sq, peak = sector_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w),
-                                       i_start, 1 if i_start > 0.0 else 4)
+        i_t, sq, high, low = sector_average(duty, v_dd, e, r_ph, p[L_PH], math.pi / (3.0 * p[POLE_PAIRS] * w),
+                                            start_high, start_low, 1 if start_high > 0.0 else 4)
     else:
         # regeneration, rectification or stall: the plain DC equivalent (no commutation)
         i_t = u / (2.0 * r_ph)
@@ -565,7 +630,7 @@ def _averaged_drive(on, duty, v_dd, w, p, i_start, est_rate):
         copper += pwm_ripple_loss(duty, v_dd, p[RIPPLE]) * (1.0 / 3.0 if cut else 1.0)
     # the DC current from the power balance over a sector (the winding energy is periodic)
     i_dc = (copper + 2.0 * e * i_t) / v_dd if v_dd > 0.0 else 0.0
-    return i_t, i_dc, copper, peak
+    return i_t, i_dc, copper, high, low
 
 
 @njit(cache=True, _nrt=False, error_model="numpy")
@@ -574,7 +639,7 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
 
     The windings' L / R (0.1-1 ms) is taken as settled within a sub-step: the currents are the
     periodic steady state of the sector at the present speed, duty and bus voltage (warm-started
-    from the previous sub-step, kept in column IC). The bus voltage solves eq. 39 linearly
+    from the previous sub-step, kept in columns IC and IB). The bus voltage solves eq. 39 linearly
     implicitly: the total current is linearised about the last sub-step with the DC-equivalent
     conductance sum d^2 / R (an upper bound of the true one, so the coupling stays damped).
     """
@@ -597,7 +662,8 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
             w = drive_state[r, W]
             est_rate = drive_state[r, EST_RATE] if _track_sync(drive_state[r], p[r], p[r, POLE_PAIRS] * w) else -1.0
             on = throttle_to_duty(command[r], p[r, DEAD_BAND], p[r, CURVE:CURVE + CURVE_POINTS])[1]   # as above
-            i_t, i_dc, copper, peak = _averaged_drive(on, drive_state[r, DUTY], v, w, p[r], drive_state[r, IC], est_rate)
+            i_t, i_dc, copper, high, low = _averaged_drive(on, drive_state[r, DUTY], v, w, p[r], drive_state[r, IC],
+                                                           drive_state[r, IB], est_rate)
             i_dc += p[r, QUIESCENT]
             drive_state[r, E_ESC] += v * p[r, QUIESCENT] * h
             total += i_dc
@@ -606,8 +672,8 @@ def _averaged(drive_state, battery_state, command, load_coef, dt, p, battery_par
                                                   p[r, FRICTION], p[r, INERTIA], h)
             w_mid = 0.5 * (w + w1)
             drive_state[r, IA] = i_t
-            drive_state[r, IB] = -i_t
-            drive_state[r, IC] = peak
+            drive_state[r, IB] = low
+            drive_state[r, IC] = high
             drive_state[r, W] = w1
             drive_state[r, E_COPPER] += copper * h
             drive_state[r, E_FRICTION] += m_fric * w_mid * h

@@ -135,6 +135,5 @@ def steady_motor(params_row, duty: float, voltage_v: float, load_torque) -> tupl
 def _sector_current(p, duty, voltage_v, w):
     e = p[propulsion.KE] * w
     t_s = math.pi / (3.0 * p[propulsion.POLE_PAIRS] * w)
-    i_t, sq, _ = propulsion.sector_average(duty, voltage_v, e, p[propulsion.R_PH], p[propulsion.L_PH], t_s, 0.0,
-                                           200)
-    return i_t, sq
+    return propulsion.sector_average(duty, voltage_v, e, p[propulsion.R_PH], p[propulsion.L_PH], t_s, 0.0, 0.0,
+                                     200)[:2]
