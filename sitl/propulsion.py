@@ -376,23 +376,34 @@ def _outgoing(i0, rate_out, sector):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _newton_step(t, p0, q, c, inv_tau, t_max, settled):
-    """One Newton step towards the zero of y(t) = p0 + q t + c exp(-t / tau) (_ramp_solution), kept
-    within [0, t_max]; settled: y no longer falls (t = t_max from then on). Without a branch, so that
-    the two commutations' steps interleave (sector_average). Returns (t, settled)."""
-    ex = math.exp(-t * inv_tau)
-    y = p0 + q * t + c * ex
-    dy = q - c * inv_tau * ex
-    settled = settled or dy >= 0.0
-    return (t_max if settled else min(max(t - y / dy, 0.0), t_max)), settled
+def _decay_to(t_new, t, ex, inv_tau):
+    """exp(-t_new / tau) from ex = exp(-t / tau): for a step |x| = |t_new - t| / tau <= 0.01, ex
+    exp(-x) by its Taylor series to x^4 (relative error below x^5 / 120 < 1e-12), else exp."""
+    x = (t_new - t) * inv_tau
+    if abs(x) <= 0.01:
+        return ex * (1.0 - x * (1.0 - x * (0.5 - x * (1.0 / 6.0 - x * (1.0 / 24.0)))))
+    return math.exp(-t_new * inv_tau)
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _sector_end(i0, t_c, rate_common, p_out, q_out, c_out, sector):
+def _newton_step(t, ex, p0, q, c, inv_tau, t_max, settled):
+    """One Newton step towards the zero of y(t) = p0 + q t + c exp(-t / tau) (_ramp_solution), kept
+    within [0, t_max], ex = exp(-t / tau); settled: y no longer falls (t = t_max from then on).
+    Without a branch on y, so that the two commutations' steps interleave (sector_average).
+    Returns (t, exp(-t / tau), settled) after the step."""
+    y = p0 + q * t + c * ex
+    dy = q - c * inv_tau * ex
+    settled = settled or dy >= 0.0
+    t_new = t_max if settled else min(max(t - y / dy, 0.0), t_max)
+    return t_new, _decay_to(t_new, t, ex, inv_tau), settled
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _sector_end(i0, t_c, ex, rate_common, p_out, q_out, c_out, sector):
     """A sector from line current i0: its commutation, of duration t_c, and the recovery after it.
 
     Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t (its solution
-    (p_out, q_out, c_out), _outgoing), common C + beta t (C = rate_common). Then the line recovers
+    (p_out, q_out, c_out), _outgoing), common C + beta t (C = rate_common); ex = exp(-t_c / tau). Then the line recovers
     towards i_inf = u / R_line for T_s - t_c; its decay exp(-(T_s - t_c) / tau) is sector_decay =
     exp(-T_s / tau) over exp(-t_c / tau) (one exp for both sectors). Returns (line current at the
     end of the sector, integral of the torque current (common - (t / T_s) outgoing, then the line
@@ -406,7 +417,6 @@ def _sector_end(i0, t_c, rate_common, p_out, q_out, c_out, sector):
     (the end current, its square) and whose decay a = exp(-(T_s - t_c) / tau) grows by a / tau.
     """
     inv_r, tau, inv_tau, inv_ts, beta, sector_decay, i_inf, _l_ph, t_s = sector
-    ex = math.exp(-t_c * inv_tau)
     t_out = _ramp_response(p_out, q_out, c_out, tau, t_c, ex)[2]
     p_common, q_common, c_common = _ramp_solution(i0, rate_common / 3.0, beta / 3.0, inv_r, tau)
     i1, common, _t = _ramp_response(p_common, q_common, c_common, tau, t_c, ex)
@@ -449,10 +459,11 @@ def _sector(i0, rate_out, rate_common, sector):
     """A sector from i0 on its own (_outgoing, two _newton_step, _sector_end); values only."""
     _inv_r, _tau, inv_tau, _inv_ts, _beta, _sector_decay, _i_inf, _l_ph, t_s = sector
     p0, q, c, t_c = _outgoing(i0, rate_out, sector)
+    ex = math.exp(-t_c * inv_tau)
     settled = False
     for _ in range(2):
-        t_c, settled = _newton_step(t_c, p0, q, c, inv_tau, t_s, settled)
-    return _sector_end(i0, t_c, rate_common, p0, q, c, sector)[:3]
+        t_c, ex, settled = _newton_step(t_c, ex, p0, q, c, inv_tau, t_s, settled)
+    return _sector_end(i0, t_c, ex, rate_common, p0, q, c, sector)[:3]
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
@@ -497,16 +508,19 @@ def sector_average(duty, v_dd, e, r_ph, l_ph, t_s, start_high, start_low, max_it
     for _ in range(max_iter):
         p_high, q_high, c_high, t_high = _outgoing(high, out_high, sector)
         p_low, q_low, c_low, t_low = _outgoing(low, out_low, sector)
+        ex_high = math.exp(-t_high * inv_tau)
+        ex_low = math.exp(-t_low * inv_tau)
         settled_high = settled_low = False
         for _step in range(2):
-            t_high, settled_high = _newton_step(t_high, p_high, q_high, c_high, inv_tau, t_s, settled_high)
-            t_low, settled_low = _newton_step(t_low, p_low, q_low, c_low, inv_tau, t_s, settled_low)
-        end_high, torque_high, square_high = _sector_end(high, t_high, common_high, p_high, q_high, c_high,
+            t_high, ex_high, settled_high = _newton_step(t_high, ex_high, p_high, q_high, c_high, inv_tau, t_s,
+                                                         settled_high)
+            t_low, ex_low, settled_low = _newton_step(t_low, ex_low, p_low, q_low, c_low, inv_tau, t_s, settled_low)
+        end_high, torque_high, square_high = _sector_end(high, t_high, ex_high, common_high, p_high, q_high, c_high,
                                                          sector)[:3]
         shift = end_high - low
         if abs(shift) <= CARRY_OVER * low:
-            end_low, torque_low, square_low, d_end, d_torque, d_square = _sector_end(low, t_low, common_low, p_low,
-                                                                                   q_low, c_low, sector)
+            end_low, torque_low, square_low, d_end, d_torque, d_square = _sector_end(low, t_low, ex_low, common_low,
+                                                                                   p_low, q_low, c_low, sector)
             end_low += d_end * shift
             torque_low += d_torque * shift
             square_low += d_square * shift
