@@ -388,8 +388,8 @@ def _decay_to(t_new, t, ex, inv_tau):
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def _newton_step(t, ex, p0, q, c, inv_tau, t_max, settled):
     """One Newton step towards the zero of y(t) = p0 + q t + c exp(-t / tau) (_ramp_solution), kept
-    within [0, t_max], ex = exp(-t / tau); settled: y no longer falls (t = t_max from then on).
-    Without a branch on y, so that the two commutations' steps interleave (sector_average).
+    within [0, t_max], ex = exp(-t / tau); settled: y no longer falls (t = t_max from then on; a
+    flag rather than a break, so that the two commutations' steps interleave, sector_average).
     Returns (t, exp(-t / tau), settled) after the step."""
     y = p0 + q * t + c * ex
     dy = q - c * inv_tau * ex
@@ -403,9 +403,10 @@ def _sector_end(i0, t_c, ex, rate_common, p_out, q_out, c_out, sector):
     """A sector from line current i0: its commutation, of duration t_c, and the recovery after it.
 
     Per phase L_ph di/dt = u - R_ph i, with (magnitudes, 3 u): outgoing -A + 2 beta t (its solution
-    (p_out, q_out, c_out), _outgoing), common C + beta t (C = rate_common); ex = exp(-t_c / tau). Then the line recovers
-    towards i_inf = u / R_line for T_s - t_c; its decay exp(-(T_s - t_c) / tau) is sector_decay =
-    exp(-T_s / tau) over exp(-t_c / tau) (one exp for both sectors). Returns (line current at the
+    (p_out, q_out, c_out), _outgoing), common C + beta t (C = rate_common); ex = exp(-t_c / tau).
+    Then the line recovers towards i_inf = u / R_line for T_s - t_c; its decay
+    exp(-(T_s - t_c) / tau) is sector_decay = exp(-T_s / tau) over ex (one exp for both sectors,
+    the same value to rounding). Returns (line current at the
     end of the sector, integral of the torque current (common - (t / T_s) outgoing, then the line
     current), integral of sum i^2) and their derivatives with respect to i0.
 
