@@ -39,16 +39,17 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-from scipy.optimize import least_squares
+from typing import TYPE_CHECKING
 
-from . import propulsion
+import numpy as np
+
 from .airframe import parse_airframe, read_text_file
-from .atmosphere import isa
-from .bldc_motor import ripple_coefficient
-from .esc import CURVE_POINTS
-from .stand_csv import StandFile, bin_by_throttle, read_stand_csv
-from .thrust_stand import steady_motor
+
+# scipy.optimize and the compiled models (numba) are imported where they are used: the command
+# line's parser imports this module for its arguments, and a cold run's second core starts only
+# once the parser is built (sitl/compile_ahead.py)
+if TYPE_CHECKING:
+    from .stand_csv import StandFile
 
 DUTY_KNOTS = np.array([0.0, 0.2, 0.5, 0.8, 1.0])   # points of the 11-point duty_curve: it holds the map exactly
 MOTOR_NAMES = ("phase_to_phase_resistance_ohm", "friction_torque_n_m", "viscous_damping_n_m_s_rad",
@@ -72,6 +73,11 @@ CT_EXPONENT_BOUNDS = (0.0, 0.5)
 CP_EXPONENT_BOUNDS = (-0.25, 0.25)
 
 
+def _sea_level_density() -> float:
+    from .atmosphere import isa
+    return float(isa(0.0)[2])
+
+
 @dataclass
 class Rig:
     """What the user states about the motor and propeller, and the assumed values."""
@@ -79,7 +85,7 @@ class Rig:
     poles: int
     diameter_m: float
     blades: int = 2
-    rho: float = float(isa(0.0)[2])
+    rho: float = field(default_factory=_sea_level_density)
     inductance_h: float | None = None       # None: tau_e R
     pwm_frequency_hz: float = ASSUMED["pwm_frequency_hz"]
 
@@ -133,6 +139,8 @@ def _law_fit(rpm, measured, scale, law: PropellerLaw, exponent_bounds):
     def res(x):
         return (np.interp(rpm, rows, x[0] * (rows / law.rpm_ref) ** x[1]) * scale - measured) / sigma
 
+    from scipy.optimize import least_squares
+
     x0 = [float(np.median(measured / scale)), 0.5 * sum(exponent_bounds)]
     sol = least_squares(res, x0, bounds=([1e-4, exponent_bounds[0]], [2.0, exponent_bounds[1]]))
     return tuple(sol.x.tolist()), tuple(_std_errors(sol).tolist())
@@ -166,6 +174,9 @@ def duty_of(knots, throttle) -> float:
 
 def motor_row(theta, rig: Rig) -> np.ndarray:
     """A drive_params row (propulsion.py columns) of the motor parameters theta (MOTOR_NAMES)."""
+    from . import propulsion
+    from .bldc_motor import ripple_coefficient
+
     p = np.zeros(propulsion.DRIVE_PARAM_SIZE)
     r_ll = theta[0]
     p[propulsion.R_PH] = 0.5 * r_ll
@@ -182,6 +193,8 @@ def motor_row(theta, rig: Rig) -> np.ndarray:
 def predict_rows(theta, law: PropellerLaw, rows, rig: Rig, cp=None) -> np.ndarray:
     """[rpm, DC current, thrust N, shaft torque N m] of the model at each row's throttle and
     measured bus voltage."""
+    from .thrust_stand import steady_motor
+
     p = motor_row(theta, rig)
     knots = theta[5:5 + len(DUTY_KNOTS)]
     d = rig.diameter_m
@@ -216,6 +229,7 @@ class Calibration:
         return dict(zip(MOTOR_NAMES, self.theta.tolist()))
 
     def duty_curve(self) -> list[float]:
+        from .esc import CURVE_POINTS
         knots = self.theta[5:5 + len(DUTY_KNOTS)]
         return [duty_of(knots, t) for t in np.linspace(0.0, 1.0, CURVE_POINTS)]
 
@@ -321,6 +335,7 @@ def _fit(files, rig: Rig, propeller_of: list[str], hold: dict, why) -> Calibrati
     x_scale = np.r_[np.maximum((hi_x - lo_x)[:n_m] * 0.05, 1e-9), [0.01, 0.05] * len(cp_free)]
     cov = np.zeros((len(x0), len(x0)))
     if len(x0):
+        from scipy.optimize import least_squares
         sol = least_squares(residuals, x0, bounds=(lo_x, hi_x), x_scale=x_scale, xtol=1e-8, ftol=1e-8)
         x, fun = sol.x, sol.fun
         dof = max(len(fun) - len(x), 1)
@@ -370,6 +385,7 @@ def _from_fractions(u) -> np.ndarray:
 
 
 def _fit_rows(f: StandFile) -> list[dict]:
+    from .stand_csv import bin_by_throttle
     return bin_by_throttle(f.rows, ASSUMED["ramp_bins"])
 
 
@@ -412,6 +428,8 @@ def first_order_equivalent(airframe, throttles=np.linspace(0.2, 1.0, 9), hover_t
     """Seed-2 eq. 1.17 coefficients that mimic an airframe's averaged level on its full battery:
     C_R, w_b by least squares on the steady speeds; T_m from the 63 % time of a throttle step
     around hover; the drive efficiency (shaft / battery power) at hover."""
+    from . import propulsion
+    from .atmosphere import isa
     from .propeller import build_propeller, thrust_torque
     from .thrust_stand import run_thrust_stand
 
@@ -733,7 +751,7 @@ def add_arguments(p) -> None:
 def run_command(args) -> int:
     import json
     from .airframe import AirframeError, load_airframe, resolve_airframe_path
-    from .stand_csv import StandCsvError
+    from .stand_csv import StandCsvError, read_stand_csv
 
     rig = Rig(args.kv, args.poles, args.diameter_m, args.blades, pwm_frequency_hz=args.pwm_frequency_hz,
               inductance_h=args.inductance_h)

@@ -13,7 +13,7 @@ import pytest
 
 from sitl import calibrate as cal
 from sitl.airframe import load_airframe, resolve_airframe_path
-from sitl.stand_csv import StandCsvError, read_stand_csv
+from sitl.stand_csv import StandCsvError, bin_by_throttle, read_stand_csv
 from sitl.thrust_stand import run_thrust_stand
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "thrust_stand"
@@ -103,7 +103,7 @@ def test_ramp_rows_that_lag_and_a_current_limit_are_dropped(tmp_path):
     why = [w for _, w in f.dropped]
     assert any(w.startswith("unsteady") for w in why) and any(w.startswith("supply current limit") for w in why)
     assert all(r["time_s"] >= 1.0 for r in f.rows) and all(r["esc_us"] < 1900 for r in f.rows)
-    assert len(cal.bin_by_throttle(f.rows, 30)) <= 30
+    assert len(bin_by_throttle(f.rows, 30)) <= 30
 
 
 @needs_data
