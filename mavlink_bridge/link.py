@@ -36,6 +36,11 @@ above; None = shut down. The link adds the thread's CPU time of its compiled ste
 (seconds), which the daemon's stop line counts as the plant's (with the decode and the encoders they
 include) and the rest as the link's.
 
+``snapshots`` and ``keep_snapshots(keep)`` (optional, PX4): a sitl.snapshots.PlantSnapshots the
+link's compiled runs copy the plant into after each step while kept; the daemon loop keeps it when
+unpaced, and its runs then go on past the monitoring's due times (until_us is then only what must
+act at its own step), to a full ring or the ring's wake flag.
+
 ``wants_real_time`` (optional, default False): a link may set it while it has no lockstep partner yet,
 so the daemon paces at real time even in ``--fast`` mode (PX4 start-up, px4-sitl-notes.md §2.5).
 """

@@ -236,6 +236,7 @@ class MonitorLink:
         # where publish finds each value in the plant's readout (sitl.readout)
         self.readout = readout or readout_layout(self.n_rotors, len(airframe.servos), airframe.fidelity)
         self.tlog = tlog                      # callable(frames, sim time us), optional
+        self.on_request = None                # callable, after each PARAM_SET or command received (receiver thread)
         self.stats = MonitorStats()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self.key = key
@@ -504,6 +505,9 @@ class MonitorLink:
                 self._handle(m, addr)
             except Exception:                  # a message we cannot act on must not end the receiver
                 self.stats.malformed += 1
+            on_request = self.on_request       # once: the daemon thread may clear it
+            if on_request is not None and m.get_type() in ("PARAM_SET", "COMMAND_LONG", "COMMAND_INT"):
+                on_request()                   # the daemon acts on it at the next step (sitl.snapshots)
 
     @staticmethod
     def _allow_unsigned(parser, msg_id: int) -> bool:

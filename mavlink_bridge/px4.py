@@ -59,6 +59,7 @@ from mavlink_bridge import px4_exchange, px4_wire  # noqa: E402
 from mavlink_bridge.link import RateLimitedWarning, StepRequest, message_interval_us  # noqa: E402
 from sitl.airframe import Airframe  # noqa: E402
 from sitl.kernel import D_RHO, STEP_OK  # noqa: E402
+from sitl.snapshots import PlantSnapshots  # noqa: E402
 from sitl.sensors import (G_ALT, G_EPH, G_EPV, G_FIX_TYPE, G_LAT, G_LON, G_SATELLITES, G_SIZE, G_VEL,  # noqa: E402
                           HAS_ACCEL, HAS_BARO, HAS_FIX, HAS_GYRO, HAS_MAG, GpsFix, Home, MapProjection, SensorConfig,
                           SensorRanges, SensorSample, SensorSuite)
@@ -74,6 +75,7 @@ from mavlink_bridge.px4_wire import FIELDS_ACCEL, FIELDS_BARO, FIELDS_GYRO, FIEL
 MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED          # 128
 FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
+SNAPSHOT_RING_S = 0.1                         # sim time a serving run may go past the monitoring's due time
 STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
 SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
@@ -495,6 +497,7 @@ class Px4Link:
         self.exchange_compiled_s = 0.0           # the thread's CPU time from PX4's bytes to the frames (sampled)
         self._serve_kernel = px4_exchange.SERVES.get(plant.fidelity) if plant is not None else None
         self._held = None                        # what a serving run left for the Python path (_serve_run)
+        self.snapshots = None                    # the plant after each step of a serving run (keep_snapshots)
         if self._serve_kernel is None:
             return
         a = self.actuators
@@ -502,6 +505,7 @@ class Px4Link:
             raise ValueError(f"{self.airframe.path}: the plant has {plant.n_rotors} rotors and {plant.n_servos} "
                              f"servos, the [px4] channels map {a.motor_channels.size} and {a.servo_channels.size}")
         self.exchange_plant = plant
+        self.snapshots = PlantSnapshots(plant, max(1, round(SNAPSHOT_RING_S * 1e6 / self.step_us)))
         self._socket, self._socket_fd = None, -1
         self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
         self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
@@ -514,7 +518,7 @@ class Px4Link:
             tuple(px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max,
                                          self._throttle, self._servo)),
             tuple(px4_exchange.PlantOperands(*plant.kernel_operands(self._servo))),
-            *self._exchange_sensor_records)
+            *self._exchange_sensor_records, self.snapshots.record())
         px4_exchange.set_sensor_records(self._exchange_records, *self._exchange_sensor_records)   # compiled now
         self._io[[px4_exchange.X_DT_US, px4_exchange.X_SYSID, px4_exchange.X_COMPID]] = (
             self.step_us, self._enc.sysid, self._enc.compid)     # the link's constants
@@ -628,6 +632,11 @@ class Px4Link:
         if plant is not self.exchange_plant:
             return self._step_or_exchange(None, 1, until_us)
         return self._step_or_exchange(plant, 1 if self.battery is not None else max_steps, until_us)
+
+    def keep_snapshots(self, keep: bool) -> None:
+        """Whether serving runs copy the plant into ``self.snapshots`` after each step and go on past
+        until_us's monitoring due times to a full ring (sitl.snapshots; the daemon loop sets it)."""
+        self._io[px4_exchange.X_KEEP_SNAPSHOTS] = int(keep)
 
     def _step_or_exchange(self, plant, max_steps: int = 1, until_us: int = 2 ** 62):
         try:

@@ -18,8 +18,11 @@ step, with the GIL released:
   3. the plant stepped by its level's kernel (sitl.kernel.PLANT_STEPS) on its own buffer;
   4. the sensors and the frames of the step, px4_wire.frames_from_plant as Px4Link.publish_plant
      calls it, sent with libc send/sendto without waiting;
-  5. the next step's scalars as Px4Link would set them (PX4 time, sequence number, the state
-     stream's due time), until max_steps or the sim time the daemon's monitoring is due.
+  5. with ``snapshots`` kept (io[X_KEEP_SNAPSHOTS], sitl.snapshots), a copy of the plant's buffer
+     after the step into the next row of the ring;
+  6. the next step's scalars as Px4Link would set them (PX4 time, sequence number, the state
+     stream's due time), until max_steps, the sim time until_us (the daemon's monitoring is due, or,
+     with snapshots kept, a scenario event), a full ring or the ring's wake flag set.
 Anything else ends the run with a reason (the exit codes below): a time-out, the end of the stream,
 a frame sent only in part, a sensor stream that needs a new block of noise, a refused step. The link
 counts the run's steps and frames (Px4Link._settle) as its Python path counts them.
@@ -32,6 +35,7 @@ fields are records (numba named tuples, stored as plain tuples of their fields):
   ``plant``     PlantOperands: what the plant's kernel takes besides the commands (Plant.kernel_operands)
   ``sensor_params``, ``sensor_state``: the sensor suite's records (SensorSuite.records; a new suite
                 state is set with set_sensor_records)
+  ``snapshots`` the link's PlantSnapshots.record(): rows, their times, the rows taken, the wake flag
 It is a numba structure (a StructRef) rather than arguments because numba types and unboxes every
 argument of a call from Python: the 32 arrays of these records cost 6 us a call (hot caches), the
 one structure about 1.5 us.
@@ -92,7 +96,8 @@ X_SENT_BYTES = 25      # of the last step's out[:X_END] (SEND_INCOMPLETE)
 X_WAITED_NS = 26       # the last wait's wall time (NOTHING_RECEIVED)
 X_BLOCKED_NS = 27      # wall time waiting for PX4, summed
 X_COMPUTE_NS = 28      # the thread's CPU time from the bytes to the frames, sampled (CPU_SAMPLE_EVERY) and scaled
-X_SIZE = 29
+X_KEEP_SNAPSHOTS = 29  # in: 1 = copy the plant into the snapshot ring after each step, stop when it is full
+X_SIZE = 30
 
 # what an exchange returns
 FALL_BACK = 0          # not the common case: nothing touched
@@ -148,19 +153,19 @@ class ExchangeRecordsType(types.StructRef):
 
 class ExchangeRecords(structref.StructRefProxy):
     """What one link's exchange reads and writes (module docstring): ExchangeRecords(io, wire,
-    actuators, plant, sensor_params, sensor_state), each record a plain tuple of its fields."""
+    actuators, plant, sensor_params, sensor_state, snapshots), each record a plain tuple of its fields."""
 
     def __new__(cls, *fields):
         return _new_records(*fields)         # numba's own constructor would compile in every process
 
 
 structref.define_proxy(ExchangeRecords, ExchangeRecordsType,
-                       ["io", "wire", "actuators", "plant", "sensor_params", "sensor_state"])
+                       ["io", "wire", "actuators", "plant", "sensor_params", "sensor_state", "snapshots"])
 
 
 @njit(cache=True)
-def _new_records(io, wire, actuators, plant, sensor_params, sensor_state):
-    return ExchangeRecords(io, wire, actuators, plant, sensor_params, sensor_state)
+def _new_records(io, wire, actuators, plant, sensor_params, sensor_state, snapshots):
+    return ExchangeRecords(io, wire, actuators, plant, sensor_params, sensor_state, snapshots)
 
 
 @njit(cache=True)
@@ -277,9 +282,15 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
     """Serve PX4 from the link's socket: wait for its bytes, _exchange them, send the step's frames,
     and go on with the next step's scalars (what Px4Link._sent and _prepare_exchange would set),
     until max_steps are made or the plant's time reaches until_us (SERVED), or anything the link's
-    Python path must see: returns why (the exit codes above), the X_RUN_* counts in records.io."""
+    Python path must see: returns why (the exit codes above), the X_RUN_* counts in records.io. With
+    io[X_KEEP_SNAPSHOTS], each step's plant goes into the snapshot ring, and a full ring or its wake
+    flag ends the run (SERVED) too."""
     io, wire, clock = records.io, Px4Wire(*records.wire), Px4Socket(*sock).clock
-    for k in range(X_RUN_STEPS, X_SIZE):
+    buffer = PlantOperands(*records.plant).buffer
+    rows, times_us, taken, wake = records.snapshots
+    ring = rows.shape[0] if io[X_KEEP_SNAPSHOTS] else 0
+    taken[0] = 0
+    for k in range(X_RUN_STEPS, X_KEEP_SNAPSHOTS):
         io[k] = 0
     io[X_SENSOR_RESULT] = 0
     while True:
@@ -302,6 +313,10 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
         if outcome != STEPPED:
             return outcome
         io[X_RUN_STEPS] += 1
+        if ring:
+            rows[taken[0], :] = buffer
+            times_us[taken[0]] = io[X_PLANT_US]
+            taken[0] += 1
         t, result, state_due = io[X_PX4_US], io[X_SENSOR_RESULT], io[X_STATE_DUE]
         gps = (result & HAS_FIX) != 0
         io[X_RUN_GPS] += gps
@@ -317,7 +332,7 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
             return SEND_INCOMPLETE
         if result & NEEDS_SERVICE:
             return SERVICE_DUE
-        if io[X_RUN_STEPS] >= max_steps or io[X_PLANT_US] >= until_us:
+        if io[X_RUN_STEPS] >= max_steps or io[X_PLANT_US] >= until_us or ring and (taken[0] == ring or wake[0]):
             return SERVED
         io[X_PLANT_US] += io[X_DT_US]
         io[X_PX4_US] = t + io[X_DT_US]

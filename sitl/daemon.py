@@ -4,7 +4,8 @@
     loop: req = link.next_step(); None -> stop; req.reset -> plant.reset()
           plant.step(req.commands, req.dt_us); link.publish(plant.truth()); pace unless link.paces_itself
     (``run_loop``: a link with ``publish_plant`` sends from the plant's arrays, no Truth per step; a
-    link built with the plant steps it and replies itself in one compiled call, ``link.exchange``)
+    link built with the plant steps it and replies itself in one compiled call, ``link.exchange``,
+    and unpaced keeps each step's plant for the monitoring in a snapshot ring, sitl.snapshots)
 
 Pacing (PX4, autopilot-protocols.md §1.8 step 4: "the simulator does the wall-clock pacing; PX4 only
 follows sim time"): at real time, at a speed factor (``--speed X``, else ``PX4_SIM_SPEED_FACTOR``,
@@ -141,13 +142,15 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     ``next_due_us`` attribute (sitl.monitoring.Monitoring: the sim time of its next stream, log row,
     scenario event or parameter poll) is called only from that time on and on the step after a reset,
     with the step's Truth if the loop built one, else None (it reads the plant itself); any other
-    ``on_step`` every step, with a Truth."""
+    ``on_step`` every step, with a Truth. Unpaced, with a link that keeps a snapshot ring and an
+    ``on_step`` that takes snapshots (Monitoring), a serving run goes on past those due times to
+    ``on_step.next_wake_us``, a full ring or the ring's wake flag, and ``on_step.take_snapshot`` gets
+    the due steps but the last from the ring (sitl.snapshots)."""
     if not plant.warmed_up:
         raise RuntimeError("plant.warm_up() before the link listens: the autopilot must not wait for a compile")
     stats = LoopStats() if stats is None else stats
     stats.clock, stats.clock_start, stats.clock_end = clock, clock(), None
     t_start = time.perf_counter()
-    wall = time.perf_counter
     plant.reset()
     link.publish(plant.truth())
     paces_itself = bool(link.paces_itself)
@@ -156,52 +159,82 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
     many = paces_itself or pacer.speed is None          # else the pacer runs between steps
     compiled_s = getattr(link, "exchange_compiled_s", 0.0)
     gated = on_step is not None and hasattr(on_step, "next_due_us")
+    # unpaced, a serving run goes on past the monitoring's due times, and the monitoring takes the
+    # steps it had due from the link's snapshot ring afterwards (sitl.snapshots)
+    ring = getattr(link, "snapshots", None) if exchange is not None and many and gated \
+        and hasattr(on_step, "take_snapshot") else None
+    if ring is not None:
+        link.keep_snapshots(True)
+        on_step.wake_with(ring.wake)
+    wall = time.perf_counter
     sim_us = 0
-    while max_steps is None or stats.steps < max_steps:
-        if exchange is None:
-            req = link.next_step()
-        else:                           # as many steps as can go before on_step or max_steps
-            req = exchange(plant, 1 if not many else max_steps - stats.steps if max_steps else NO_LIMIT,
-                           on_step.next_due_us if gated else sim_us + 1 if on_step is not None else NO_LIMIT)
-        if req is None:
-            break
-        truth = None
-        if type(req) is int:            # steps made and answered inside the link, in compiled code
-            reset = False
-            stats.plant_s += link.exchange_compiled_s - compiled_s
-            compiled_s = link.exchange_compiled_s
-            stats.steps += req - 1
-        else:
-            reset = req.reset
-            if reset:
-                plant.reset()
-                stats.resets += 1
-            t0 = wall()
-            plant.step(req.commands, req.dt_us)
-            stats.plant_s += wall() - t0
-            if publish_plant is None:
-                truth = plant.truth()
-                link.publish(truth)
+    try:
+        while max_steps is None or stats.steps < max_steps:
+            if exchange is None:
+                req = link.next_step()
+            else:                           # as many steps as can go before on_step or max_steps
+                req = exchange(plant, 1 if not many else max_steps - stats.steps if max_steps else NO_LIMIT,
+                               on_step.next_wake_us if ring is not None else on_step.next_due_us if gated
+                               else sim_us + 1 if on_step is not None else NO_LIMIT)
+            if req is None:
+                break
+            truth = None
+            if type(req) is int:            # steps made and answered inside the link, in compiled code
+                reset = False
+                stats.plant_s += link.exchange_compiled_s - compiled_s
+                compiled_s = link.exchange_compiled_s
+                stats.steps += req - 1
+                if ring is not None and ring.taken[0] > 1:
+                    _monitor_snapshots(ring, on_step, stats, clock)
             else:
-                publish_plant(plant)
-        stats.steps += 1
-        sim_us = stats.sim_us = plant.time_us
-        if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us):
-            stats.monitoring_calls += 1
-            if truth is None and not gated:
-                truth = plant.truth()
-            if stats.monitoring_calls % MONITORING_SAMPLE == 1:
-                t0 = clock()
-                on_step(truth)
-                stats.monitoring_sampled_s += clock() - t0
-                stats.monitoring_sampled += 1
-            else:
-                on_step(truth)
-        if not paces_itself:
-            pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
+                reset = req.reset
+                if reset:
+                    plant.reset()
+                    stats.resets += 1
+                t0 = wall()
+                plant.step(req.commands, req.dt_us)
+                stats.plant_s += wall() - t0
+                if publish_plant is None:
+                    truth = plant.truth()
+                    link.publish(truth)
+                else:
+                    publish_plant(plant)
+            stats.steps += 1
+            sim_us = stats.sim_us = plant.time_us
+            if on_step is not None and (not gated or reset or sim_us >= on_step.next_due_us
+                                        or ring is not None and ring.wake[0]):
+                if truth is None and not gated:
+                    truth = plant.truth()
+                _monitor(on_step, (truth,), stats, clock)
+            if not paces_itself:
+                pacer.pace(sim_us, real_time=bool(getattr(link, "wants_real_time", False)))
+    finally:
+        if ring is not None:
+            link.keep_snapshots(False)
+            on_step.wake_with(None)
     stats.clock_end = clock()
     stats.wall_s = time.perf_counter() - t_start
     return stats
+
+
+def _monitor(call, args, stats: LoopStats, clock) -> None:
+    """One monitoring call, timed on one in MONITORING_SAMPLE (LoopStats)."""
+    stats.monitoring_calls += 1
+    if stats.monitoring_calls % MONITORING_SAMPLE == 1:
+        t0 = clock()
+        call(*args)
+        stats.monitoring_sampled_s += clock() - t0
+        stats.monitoring_sampled += 1
+    else:
+        call(*args)
+
+
+def _monitor_snapshots(ring, on_step, stats: LoopStats, clock) -> None:
+    """The monitoring's due steps of a serving run but its last, from the ring (sitl.snapshots)."""
+    n = int(ring.taken[0]) - 1
+    for k, t in enumerate(ring.times_us[:n].tolist()):
+        if t >= on_step.next_due_us:
+            _monitor(on_step.take_snapshot, (ring.rows[k], t), stats, clock)
 
 
 def make_link(autopilot: str, airframe, *, instance: int = 0, udp: bool = False, log=print, **kw):

@@ -14,6 +14,13 @@ calls in only from then on (and after a reset), so the streams and the log hold 
 held when this ran every step. Gusts or turbulence change the wind every step: then it runs every
 step; a steady wind changes only with a parameter, so it is computed and set again only on a call
 that applied one (or a scenario event, or after a reset).
+
+Unpaced beside PX4 the daemon loop does not end the link's compiled run at each of those times: the
+run keeps each step's plant in a snapshot ring (sitl.snapshots) and ends at ``next_wake_us`` (the
+first call, gusts, a scenario event), at a full ring, or one step after a PARAM_SET or command came
+in over MAVLink (``wake_with``: the receiver thread sets the ring's flag, and no parameter poll is
+due then); ``take_snapshot`` then sends and writes, for each due step but the last, what a call at
+that step would have.
 """
 from __future__ import annotations
 
@@ -29,6 +36,7 @@ from .wind import Wind
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
 KEY_ENV = "SITL_MONITOR_KEY"
 PARAM_POLL_US = 20_000              # sim time within which a PARAM_SET over MAVLink takes effect
+NEVER_US = 2 ** 62
 
 
 def add_monitoring_arguments(p: argparse.ArgumentParser) -> None:
@@ -166,6 +174,7 @@ class Monitoring:
             self.table.set(name, value)
             self._event(0, name, value, "command line")
         self._last_us: int | None = None
+        self._wake = None                     # a snapshot ring's wake flag (wake_with)
         self.next_due_us = 0                  # sitl.daemon.run_loop calls in from this sim time on
         truth = plant.truth()                 # the first step already flies in the configured wind
         plant.set_wind(self.wind.step(truth.time_us, 0.0, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
@@ -180,6 +189,8 @@ class Monitoring:
         is read but for the wind, and only when that changes: the streams and the log read the
         plant's readout (sitl/readout.py), one compiled call instead of a Truth taken apart."""
         t = self.plant.time_us
+        if self._wake is not None:
+            self._wake[0] = 0                 # before taking what is pending: a later one wakes again
         applied, problems = self.table.apply_pending()
         for name, value in applied:
             self._event(t, name, value, "MAVLink PARAM_SET")
@@ -209,12 +220,43 @@ class Monitoring:
             self.truth_log.record(t, values)
         self.next_due_us = self._next_due_us(t)
 
+    def take_snapshot(self, buffer, t: int) -> None:
+        """A step of a serving run before its last (sitl.snapshots: ``buffer`` is the plant after the
+        step that ended at sim time t): its streams and truth-log row, as a call at that step would
+        have sent and written them. Nothing was there to apply: a scenario event or gusts end the run
+        at their step (next_wake_us), a parameter or command from the monitoring link at the next."""
+        values = self.readout.take_snapshot(buffer, t)
+        self._last_us = t
+        self.monitor.publish(t, values)
+        if self.truth_log:
+            self.truth_log.record(t, values)
+        self.next_due_us = self._next_due_us(t)
+
+    def wake_with(self, flag) -> None:
+        """While a snapshot ring is kept (sitl.snapshots): set ``flag[0]`` when the monitoring link
+        receives a parameter or a command, so that the serving run ends after its step; ``None``: stop."""
+        def wake():
+            flag[0] = 1
+
+        self._wake = flag
+        self.monitor.on_request = None if flag is None else wake
+
+    @property
+    def next_wake_us(self) -> int:
+        """With a snapshot ring: the sim time a serving run must end at, for a call on the live plant
+        (the first call; gusts, every step; a scenario event), else never."""
+        s = self.wind.settings
+        if self._last_us is None or s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:
+            return self.next_due_us
+        return self.scenario.next_time_us if self.scenario is not None else NEVER_US
+
     def _next_due_us(self, t: int) -> int:
         """The sim time of the next call with something to do (module docstring)."""
         s = self.wind.settings
         if s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:
             return t
-        due = min(t + PARAM_POLL_US, self.monitor.next_stream_us)
+        # the parameter poll: with a snapshot ring, the wake flag ends the run instead
+        due = min(NEVER_US if self._wake is not None else t + PARAM_POLL_US, self.monitor.next_stream_us)
         if self.truth_log and not self.truth_log.closed:
             due = min(due, self.truth_log.next_row_us)
         if self.scenario is not None:

@@ -111,6 +111,11 @@ class Readout:
 
     def take(self) -> list[float]:
         """The row of the plant's state now, as Python floats."""
+        return self.take_snapshot(self.plant._buffer, self.plant.time_us)
+
+    def take_snapshot(self, buffer, time_us: int) -> list[float]:
+        """The row of a copy of the plant's buffer after the step that ended at time_us (sitl.snapshots;
+        the wind is the plant's now, which a snapshot ring holds steady)."""
         p, lay = self.plant, self.layout
-        fill_readout(p._buffer, p._layout, p.wind_ned, p.home_altitude_m, p.time_us == 0, lay.per_rotor, self._row)
+        fill_readout(buffer, p._layout, p.wind_ned, p.home_altitude_m, time_us == 0, lay.per_rotor, self._row)
         return self._row[:lay.size].tolist()
