@@ -75,7 +75,7 @@ from mavlink_bridge.px4_wire import FIELDS_ACCEL, FIELDS_BARO, FIELDS_GYRO, FIEL
 MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED          # 128
 FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP  # 1
 DEFAULT_STATE_INTERVAL_US = 5000             # what PX4 asks for (request_hil_state_quaternion())
-SNAPSHOT_RING_S = 0.1                         # sim time a serving run may go past the monitoring's due time
+SNAPSHOT_RING_S = 0.5   # sim time a serving run goes past the monitoring's due times (docs/performance.md: 0.1/0.25/0.5 s)
 STALE_CONTROLS_US = 200_000
 UDP_PEER_TIMEOUT_S = 1.0
 SILENT_CLIENT_S = 1.0                        # a new connection replaces a client silent this long
