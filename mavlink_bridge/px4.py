@@ -505,11 +505,13 @@ class Px4Link:
             raise ValueError(f"{self.airframe.path}: the plant has {plant.n_rotors} rotors and {plant.n_servos} "
                              f"servos, the [px4] channels map {a.motor_channels.size} and {a.servo_channels.size}")
         self.exchange_plant = plant
-        self.snapshots = PlantSnapshots(plant, max(1, round(SNAPSHOT_RING_S * 1e6 / self.step_us)))
         self._socket, self._socket_fd = None, -1
         self._throttle, self._servo = np.zeros(plant.n_rotors), np.zeros(plant.n_servos)
         self._exchanged_commands = ActuatorCommands(self._throttle, self._servo)
         self._io = np.zeros(px4_exchange.X_SIZE, np.int64)
+        x = px4_exchange
+        self.snapshots = PlantSnapshots(plant, max(1, round(SNAPSHOT_RING_S * 1e6 / self.step_us)), self.step_us,
+                                        self._io[x.X_SNAPSHOTS:x.X_SNAPSHOTS + 1], self._io[x.X_WAKE:x.X_WAKE + 1])
         self._exchange_sensor_records = self.sensors.records()
         self._exchange_records = px4_exchange.ExchangeRecords(
             self._io,
@@ -518,7 +520,7 @@ class Px4Link:
             tuple(px4_exchange.Actuators(a.motor_channels, a.servo_channels, a.servo_min, a.servo_max,
                                          self._throttle, self._servo)),
             tuple(px4_exchange.PlantOperands(*plant.kernel_operands(self._servo))),
-            *self._exchange_sensor_records, self.snapshots.record())
+            *self._exchange_sensor_records, self.snapshots.flat)
         px4_exchange.set_sensor_records(self._exchange_records, *self._exchange_sensor_records)   # compiled now
         self._io[[px4_exchange.X_DT_US, px4_exchange.X_SYSID, px4_exchange.X_COMPID]] = (
             self.step_us, self._enc.sysid, self._enc.compid)     # the link's constants
@@ -636,7 +638,7 @@ class Px4Link:
     def keep_snapshots(self, keep: bool) -> None:
         """Whether serving runs copy the plant into ``self.snapshots`` after each step and go on past
         until_us's monitoring due times to a full ring (sitl.snapshots; the daemon loop sets it)."""
-        self._io[px4_exchange.X_KEEP_SNAPSHOTS] = int(keep)
+        self._io[px4_exchange.X_KEEP_SNAPSHOTS] = self.snapshots.capacity if keep else 0
 
     def _step_or_exchange(self, plant, max_steps: int = 1, until_us: int = 2 ** 62):
         try:

@@ -18,11 +18,11 @@ step, with the GIL released:
   3. the plant stepped by its level's kernel (sitl.kernel.PLANT_STEPS) on its own buffer;
   4. the sensors and the frames of the step, px4_wire.frames_from_plant as Px4Link.publish_plant
      calls it, sent with libc send/sendto without waiting;
-  5. with ``snapshots`` kept (io[X_KEEP_SNAPSHOTS], sitl.snapshots), a copy of the plant's buffer
+  5. with snapshots kept (io[X_KEEP_SNAPSHOTS] rows, sitl.snapshots), a copy of the plant's buffer
      after the step into the next row of the ring;
   6. the next step's scalars as Px4Link would set them (PX4 time, sequence number, the state
      stream's due time), until max_steps, the sim time until_us (the daemon's monitoring is due, or,
-     with snapshots kept, a scenario event), a full ring or the ring's wake flag set.
+     with snapshots kept, a scenario event), a full ring or io[X_WAKE] set.
 Anything else ends the run with a reason (the exit codes below): a time-out, the end of the stream,
 a frame sent only in part, a sensor stream that needs a new block of noise, a refused step. The link
 counts the run's steps and frames (Px4Link._settle) as its Python path counts them.
@@ -35,7 +35,9 @@ fields are records (numba named tuples, stored as plain tuples of their fields):
   ``plant``     PlantOperands: what the plant's kernel takes besides the commands (Plant.kernel_operands)
   ``sensor_params``, ``sensor_state``: the sensor suite's records (SensorSuite.records; a new suite
                 state is set with set_sensor_records)
-  ``snapshots`` the link's PlantSnapshots.record(): rows, their times, the rows taken, the wake flag
+  ``snapshots`` the ring's rows, one flat float64 array (PlantSnapshots.flat); io says how many
+                are kept and taken (one flat array of the records' types compiles in 2 s less than
+                a tuple with a 2-d array)
 It is a numba structure (a StructRef) rather than arguments because numba types and unboxes every
 argument of a call from Python: the 32 arrays of these records cost 6 us a call (hot caches), the
 one structure about 1.5 us.
@@ -96,8 +98,10 @@ X_SENT_BYTES = 25      # of the last step's out[:X_END] (SEND_INCOMPLETE)
 X_WAITED_NS = 26       # the last wait's wall time (NOTHING_RECEIVED)
 X_BLOCKED_NS = 27      # wall time waiting for PX4, summed
 X_COMPUTE_NS = 28      # the thread's CPU time from the bytes to the frames, sampled (CPU_SAMPLE_EVERY) and scaled
-X_KEEP_SNAPSHOTS = 29  # in: 1 = copy the plant into the snapshot ring after each step, stop when it is full
-X_SIZE = 30
+X_KEEP_SNAPSHOTS = 29  # in: rows of the snapshot ring to fill, a copy of the plant after each step (0: none)
+X_SNAPSHOTS = 30       # out: the rows filled
+X_WAKE = 31            # in, set by any thread: end the run after its step (with snapshots kept)
+X_SIZE = 32
 
 # what an exchange returns
 FALL_BACK = 0          # not the common case: nothing touched
@@ -287,9 +291,8 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
     flag ends the run (SERVED) too."""
     io, wire, clock = records.io, Px4Wire(*records.wire), Px4Socket(*sock).clock
     buffer = PlantOperands(*records.plant).buffer
-    rows, times_us, taken, wake = records.snapshots
-    ring = rows.shape[0] if io[X_KEEP_SNAPSHOTS] else 0
-    taken[0] = 0
+    ring, rows = records.snapshots, io[X_KEEP_SNAPSHOTS]
+    io[X_SNAPSHOTS] = 0
     for k in range(X_RUN_STEPS, X_KEEP_SNAPSHOTS):
         io[k] = 0
     io[X_SENSOR_RESULT] = 0
@@ -313,10 +316,11 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
         if outcome != STEPPED:
             return outcome
         io[X_RUN_STEPS] += 1
-        if ring:
-            rows[taken[0], :] = buffer
-            times_us[taken[0]] = io[X_PLANT_US]
-            taken[0] += 1
+        if rows:
+            at = io[X_SNAPSHOTS] * buffer.size
+            for i in range(buffer.size):
+                ring[at + i] = buffer[i]
+            io[X_SNAPSHOTS] += 1
         t, result, state_due = io[X_PX4_US], io[X_SENSOR_RESULT], io[X_STATE_DUE]
         gps = (result & HAS_FIX) != 0
         io[X_RUN_GPS] += gps
@@ -332,7 +336,7 @@ def _serve(step_kernel, max_steps, until_us, records, sock):
             return SEND_INCOMPLETE
         if result & NEEDS_SERVICE:
             return SERVICE_DUE
-        if io[X_RUN_STEPS] >= max_steps or io[X_PLANT_US] >= until_us or ring and (taken[0] == ring or wake[0]):
+        if io[X_RUN_STEPS] >= max_steps or io[X_PLANT_US] >= until_us or rows and (io[X_SNAPSHOTS] == rows or io[X_WAKE]):
             return SERVED
         io[X_PLANT_US] += io[X_DT_US]
         io[X_PX4_US] = t + io[X_DT_US]

@@ -185,7 +185,7 @@ def run_loop(plant, link, pacer: Pacer, *, max_steps: int | None = None, on_step
                 compiled_s = link.exchange_compiled_s
                 stats.steps += req - 1
                 if ring is not None and ring.taken[0] > 1:
-                    _monitor_snapshots(ring, on_step, stats, clock)
+                    _monitor_snapshots(ring, plant.time_us, on_step, stats, clock)
             else:
                 reset = req.reset
                 if reset:
@@ -229,10 +229,9 @@ def _monitor(call, args, stats: LoopStats, clock) -> None:
         call(*args)
 
 
-def _monitor_snapshots(ring, on_step, stats: LoopStats, clock) -> None:
+def _monitor_snapshots(ring, end_us: int, on_step, stats: LoopStats, clock) -> None:
     """The monitoring's due steps of a serving run but its last, from the ring (sitl.snapshots)."""
-    n = int(ring.taken[0]) - 1
-    for k, t in enumerate(ring.times_us[:n].tolist()):
+    for k, t in enumerate(ring.times_us(end_us)[:-1]):
         if t >= on_step.next_due_us:
             _monitor(on_step.take_snapshot, (ring.rows[k], t), stats, clock)
 

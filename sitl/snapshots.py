@@ -16,9 +16,10 @@ The daemon loop (sitl.daemon.run_loop) then hands the monitoring each row that w
 as the sim time and buffer of that step (``Monitoring.take_snapshot``), and the live plant for the
 last step: the streams and the log hold what they held when the run ended at every due time.
 
-    ring = link.snapshots                    # PlantSnapshots(plant, capacity), built with the link
+    ring = link.snapshots                    # a PlantSnapshots, built with the link
     link.keep_snapshots(True); monitoring.wake_with(ring.wake)
-    steps = link.exchange(plant, n, until_us)   # ring.taken[0] rows: ring.rows[k] after ring.times_us[k]
+    steps = link.exchange(plant, n, until_us)   # ring.taken[0] rows: ring.rows[k], the plant after
+    times = ring.times_us(plant.time_us)        # the step that ended at times[k]
 """
 from __future__ import annotations
 
@@ -26,20 +27,25 @@ import numpy as np
 
 
 class PlantSnapshots:
-    """A ring of plant buffers (module docstring), preallocated for ``capacity`` steps."""
+    """A ring of plant buffers (module docstring), preallocated for ``capacity`` steps of step_us;
+    ``taken`` (the rows the last run filled) and ``wake`` are one-element int64 arrays, views of
+    the link's own counters (px4_exchange: io[X_SNAPSHOTS], io[X_WAKE])."""
 
-    def __init__(self, plant, capacity: int):
+    def __init__(self, plant, capacity: int, step_us: int, taken: np.ndarray, wake: np.ndarray):
         if capacity < 1:
             raise ValueError(f"snapshot ring of {capacity} rows: expected at least 1")
-        self.rows = np.zeros((capacity, plant._buffer.size))    # kernel.pack's buffer, one a step
-        self.times_us = np.zeros(capacity, np.int64)             # the plant's time after that step
-        self.taken = np.zeros(1, np.int64)                       # rows the last run filled
-        self.wake = np.zeros(1, np.int64)                        # set: end the run after this step
+        self.flat = np.zeros(capacity * plant._buffer.size)      # what the compiled run writes
+        self.rows = self.flat.reshape(capacity, plant._buffer.size)   # kernel.pack's buffer, one a step
+        self.step_us = step_us
+        self.taken = taken
+        self.wake = wake
 
     @property
     def capacity(self) -> int:
         return self.rows.shape[0]
 
-    def record(self) -> tuple:
-        """What the compiled serving run reads and writes (px4_exchange.ExchangeRecords.snapshots)."""
-        return self.rows, self.times_us, self.taken, self.wake
+    def times_us(self, end_us: int) -> list[int]:
+        """The sim time after each filled row's step, the last one's being end_us (a run's steps
+        follow each other, step_us apart)."""
+        n = int(self.taken[0])
+        return [end_us - (n - 1 - k) * self.step_us for k in range(n)]
