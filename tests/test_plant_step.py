@@ -110,7 +110,7 @@ def test_truth_is_a_plain_frozen_record_of_its_own(tricopter):
                                             ("quad_x", "first_order")])
 def test_truth_holds_the_doubles_of_its_numpy_definitions(name, fidelity):
     """Plant.truth's compiled fill gives, bit for bit, what the numpy expressions of each field give:
-    x[6:10] / sqrt(q . q), R^T (a - g) with the step's DCM, the ISA density and 'on the ground' at t = 0,
+    x[6:10] / sqrt(q . q), R^T (a - g) with the step's DCM (sums left to right), the ISA density and 'on the ground' at t = 0,
     over a flight with random commands and winds."""
     from sitl import kernel
     from sitl.atmosphere import STANDARD_GRAVITY_M_S2, isa
@@ -122,11 +122,15 @@ def test_truth_holds_the_doubles_of_its_numpy_definitions(name, fidelity):
     for k in range(400):
         truth, x = plant.truth(), plant.x
         q = x[6:10]
+        # sums left to right: not R.T @ d or q . q, which numpy hands to BLAS, free to fuse the
+        # multiply-adds and to reorder them (OpenBLAS does on an AVX-512 machine: the last bit differs)
+        d, dcm = plant._accel - [0.0, 0.0, STANDARD_GRAVITY_M_S2], plant._dcm
+        specific_force = dcm[0] * d[0] + dcm[1] * d[1] + dcm[2] * d[2]
         expected = {
             "time_us": plant.time_us, "position_ned_m": x[0:3], "velocity_ned_m_s": x[3:6],
-            "quaternion_wxyz": q / math.sqrt(q.dot(q)), "angular_velocity_frd_rad_s": x[10:13],
+            "quaternion_wxyz": q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), "angular_velocity_frd_rad_s": x[10:13],
             "acceleration_ned_m_s2": plant._accel,
-            "specific_force_frd_m_s2": plant._dcm.T @ (plant._accel - [0.0, 0.0, STANDARD_GRAVITY_M_S2]),
+            "specific_force_frd_m_s2": specific_force,
             "rotor_speed_rad_s": plant.drive_state[:, 0], "servo_angle_rad": x[RIGID_STATE_SIZE::2],
             "air_density_kg_m3": plant._diag[kernel.D_RHO] if k else isa(488.0 - x[2])[2],
             "altitude_amsl_m": 488.0 - x[2], "wind_ned_m_s": plant.wind_ned,
