@@ -76,11 +76,17 @@ class _Process:
                 self._log.flush()
 
     def wait_for_line(self, text: str, timeout_s: float) -> str:
-        end = time.monotonic() + timeout_s
+        """The first line holding text. timeout_s counts from the start or from the last compile notice
+        (`sitl run` prints one a kernel on a cold numba cache), so the time-out never includes a compile."""
+        end, seen = time.monotonic() + timeout_s, 0
         while time.monotonic() < end:
-            for line in self.lines:
+            lines = self.lines[seen:]
+            for line in lines:
                 if text in line:
                     return line
+                if "compil" in line:
+                    end = time.monotonic() + timeout_s
+            seen += len(lines)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"{self.argv[0]} exited with {self.proc.returncode}:\n" + "\n".join(self.lines[-20:]))
             time.sleep(0.05)

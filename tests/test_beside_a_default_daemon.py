@@ -5,15 +5,14 @@ a free port, and the instances tests draw (sitl/instances.py) are never the defa
 from __future__ import annotations
 
 import os
-import select
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from conftest import ProcessOutput
 from sitl.instances import port_is_free, reserve
 
 # side by side (pytest -n 2 --dist loadgroup): the files that use the default ports run on one worker
@@ -28,11 +27,9 @@ def _start_default_daemon():
         return None                                           # held already: the situation under test
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--no-log"], cwd=ROOT,
                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    out, deadline = b"", time.monotonic() + 300
-    while b"monitoring:" not in out and time.monotonic() < deadline and proc.poll() is None:
-        if select.select([proc.stdout], [], [], 0.5)[0]:
-            out += os.read(proc.stdout.fileno(), 65536)
-    assert b"listening on tcp://127.0.0.1:4560" in out and b"udp:127.0.0.1:15600" in out, out
+    output = ProcessOutput(proc)
+    output.read_until(b"monitoring:", 300.0)
+    assert b"listening on tcp://127.0.0.1:4560" in output.out and b"udp:127.0.0.1:15600" in output.out, output.out
     return proc
 
 

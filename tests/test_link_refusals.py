@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import select
 import signal
 import socket
 import subprocess
@@ -24,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, encode_servo_packet  # noqa: E402
 from mavlink_bridge.link import message_interval_us  # noqa: E402
+from conftest import ProcessOutput  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
 from test_ardupilot_json import Steps  # noqa: E402
 from test_px4_link import RawPx4, daemon, rest_height  # noqa: E402
@@ -155,20 +154,11 @@ def test_sitl_run_reports_refusals_on_the_stop_line_and_the_monitoring_link():
                              "--instance", str(60 + os.getpid() % 30), "--monitor-port", "0", "--no-log"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    out = b""
-
-    def read_until(pattern: bytes, timeout_s: float):
-        nonlocal out
-        deadline = time.monotonic() + timeout_s
-        while not re.search(pattern, out) and time.monotonic() < deadline and proc.poll() is None:
-            if select.select([proc.stdout], [], [], 0.5)[0]:
-                out += os.read(proc.stdout.fileno(), 65536)
-        return re.search(pattern, out)
-
+    output = ProcessOutput(proc)
     try:
-        listen = read_until(rb"listening on tcp://127.0.0.1:(\d+)", 120.0)
-        mon = read_until(rb"on udp:127.0.0.1:(\d+)", 10.0)
-        assert listen and mon, out
+        listen = output.read_until(rb"listening on tcp://127.0.0.1:(\d+)", 120.0)
+        mon = output.read_until(rb"on udp:127.0.0.1:(\d+)", 10.0)
+        assert listen and mon, output.out
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{int(mon[1])}", source_system=255)
         gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         px4 = RawPx4(int(listen[1]))
@@ -187,7 +177,7 @@ def test_sitl_run_reports_refusals_on_the_stop_line_and_the_monitoring_link():
     finally:
         proc.send_signal(signal.SIGTERM)
         rest, _ = proc.communicate(timeout=30)
-    text = (out + rest).decode()
+    text = (output.out + rest).decode()
     assert proc.returncode == 0, text
     assert "refused HIL_ACTUATOR_CONTROLS at t = " in text                     # logged when it happened
     assert "refused: autopilot link 1 (future_time 1); monitoring 0, malformed datagrams 0" in text

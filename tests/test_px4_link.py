@@ -20,6 +20,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from conftest import ProcessOutput  # noqa: E402
 from mavlink_bridge.fake_px4 import FakePx4, hover_mission  # noqa: E402
 from mavlink_bridge.px4 import Px4Link  # noqa: E402
 from sitl.airframe import load_airframe, resolve_airframe_path  # noqa: E402
@@ -246,26 +247,18 @@ def test_sitl_run_as_a_subprocess_serves_a_px4_and_stops_on_sigterm(sitl_instanc
     proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--fast",
                              "--instance", str(instance), "--monitor-port", "0", "--no-log"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    out = b""
-
-    def read_until(marker: bytes, timeout_s: float) -> None:
-        nonlocal out
-        deadline = time.monotonic() + timeout_s
-        while marker not in out and time.monotonic() < deadline and proc.poll() is None:
-            if select.select([proc.stdout], [], [], 1.0)[0]:
-                out += os.read(proc.stdout.fileno(), 65536)      # unbuffered: nothing is left behind
-
+    output = ProcessOutput(proc)
     try:
-        read_until(b"listening on", 120.0)
-        assert f"listening on tcp://127.0.0.1:{4560 + instance}".encode() in out, out
+        output.read_until(b"listening on", 120.0)
+        assert f"listening on tcp://127.0.0.1:{4560 + instance}".encode() in output.out, output.out
         airframe = load_airframe(resolve_airframe_path("quad_x"))
         flight = FakePx4(airframe, hover_mission(2.0, 1.0), port=4560 + instance).run(240.0)
         assert flight.completed and flight.max_altitude_m == pytest.approx(2.0, abs=0.4)
-        read_until(b"waiting for the next PX4", 20.0)                  # it noticed the fake PX4 leave
+        output.read_until(b"waiting for the next PX4", 20.0)          # it noticed the fake PX4 leave
     finally:
         proc.send_signal(signal.SIGTERM)
         rest, _ = proc.communicate(timeout=20)
-    text = (out + rest).decode()
+    text = (output.out + rest).decode()
     assert proc.returncode == 0, text
     assert "PX4 connected" in text and "first HIL_ACTUATOR_CONTROLS" in text and "waiting for the next PX4" in text
     assert text.count("listening on") == 1

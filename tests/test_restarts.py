@@ -5,8 +5,6 @@ plant back on the ground, at sim time 0, and fly again."""
 from __future__ import annotations
 
 import os
-import re
-import select
 import signal
 import subprocess
 import sys
@@ -15,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ProcessOutput
 from mavlink_bridge.fake_ardupilot import FakeArduPilot
 from mavlink_bridge.fake_px4 import FakePx4, hover_mission
 from sitl.airframe import load_airframe, resolve_airframe_path
@@ -24,25 +23,17 @@ ROOT = Path(__file__).resolve().parents[1]
 RESTARTS = 20
 
 
-class Daemon:
+class Daemon(ProcessOutput):
     """``sitl run`` as a subprocess on a free instance; ``port`` is where the autopilot talks to."""
 
     def __init__(self, *args: str):
         instance = 150 + os.getpid() % 50 if "ardupilot" in args else 90 + os.getpid() % 10
-        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--fast", "--instance", str(instance),
+        super().__init__(subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--fast", "--instance", str(instance),
                                       "--monitor-port", "0", "--no-log", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
-        self.out = b""
+                                     stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONPATH=str(ROOT))))
         found = self.read_until(rb"listening on (?:tcp|udp):/*127\.0\.0\.1:(\d+)", 180.0)
         assert found, self.out.decode()
         self.port = int(found[1])
-
-    def read_until(self, pattern: bytes, timeout_s: float):
-        deadline = time.monotonic() + timeout_s
-        while not (m := re.search(pattern, self.out)) and time.monotonic() < deadline and self.proc.poll() is None:
-            if select.select([self.proc.stdout], [], [], 0.5)[0]:
-                self.out += os.read(self.proc.stdout.fileno(), 65536)
-        return m
 
     def stop(self) -> str:
         self.proc.send_signal(signal.SIGTERM)

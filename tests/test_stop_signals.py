@@ -6,7 +6,7 @@ machine), the figures are in the output (`pytest -s`)."""
 from __future__ import annotations
 
 import os
-import select
+import re
 import signal
 import socket
 import subprocess
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ProcessOutput
 from mavlink_bridge.fake_px4 import FakePx4, hover_mission
 from sitl.airframe import load_airframe, resolve_airframe_path
 
@@ -24,23 +25,18 @@ ROOT = Path(__file__).resolve().parent.parent
 STOP_BOUND_S = 5.0           # the requirement is 1 s; a loaded CI machine adds interpreter teardown
 
 
-class Daemon:
+class Daemon(ProcessOutput):
     def __init__(self, instance: int, *extra: str, env=None, airframe="quad_x"):
         self.instance = instance
         self.port = 4560 + self.instance
-        self.proc = subprocess.Popen(
+        super().__init__(subprocess.Popen(
             [sys.executable, "-m", "sitl.cli", "run", "--airframe", airframe, "--instance", str(self.instance),
              "--monitor-port", "0", "--no-log", *extra], cwd=ROOT,
             env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        self.out = b""
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
 
-    def read_until(self, marker: bytes, timeout_s: float = 300.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while marker not in self.out and time.monotonic() < deadline and self.proc.poll() is None:
-            if select.select([self.proc.stdout], [], [], 0.2)[0]:
-                self.out += os.read(self.proc.stdout.fileno(), 65536)
-        assert marker in self.out, (self.proc.poll(), self.out.decode(errors="replace"))
+    def read_until(self, marker: bytes, quiet_s: float = 300.0) -> None:
+        assert super().read_until(re.escape(marker), quiet_s), (self.proc.poll(), self.out.decode(errors="replace"))
 
     def stop(self, sig: int, state: str, codes=(0,)) -> float:
         sent = time.monotonic()
