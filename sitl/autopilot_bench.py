@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mavlink_bridge.autopilot_client import AutopilotClient, AutopilotError
-from sitl.flight_test import ARDUPILOT_HOME, PROJECT, Px4Sitl, SimDaemon, _Managed
+from sitl.flight_test import ARDUPILOT_HOME, PROJECT, Px4Sitl, SimDaemon, _Managed, on_cpu
 from sitl.instances import reserve
 
 HOVER_ALTITUDE_M = 5.0
@@ -101,7 +101,9 @@ class _ArduCopter(_Managed):
 
     log_name = "arducopter.log"
 
-    def __init__(self, binary: Path, model: str, speedup: float, rate_hz: int, instance: int, param_files=()):
+    def __init__(self, binary: Path, model: str, speedup: float, rate_hz: int, instance: int, param_files=(),
+                 cpu: int | None = None):
+        self.cpu = cpu
         defaults = binary.resolve().parents[3] / "Tools" / "autotest" / "default_params" / "copter.parm"
         if not defaults.exists():
             raise FileNotFoundError(f"{defaults} (expected beside the arducopter build)")
@@ -122,38 +124,44 @@ class _ArduCopter(_Managed):
 
 
 def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: float = 10.0, airframes=AIRFRAMES,
-                     log=print) -> list[Row]:
+                     cpu: int | None = None, log=print) -> list[Row]:
+    """``cpu``: every process of every row (ArduCopter, the partner, ``sitl run --cpu``) on that CPU."""
     binary = Path(binary)
     rows = []
+    where = "" if cpu is None else f", all on CPU {cpu}"
     with reserve("ardupilot") as held:              # an instance no other run on this machine uses
         n = held.instance
         gcs = f"udpin:127.0.0.1:{14550 + 10 * n}"
         for rate in rates:
-            log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate} (instance {n})")
-            with _ArduCopter(binary, "quad", speedup, rate, n):
+            log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate} (instance {n}{where})")
+            with _ArduCopter(binary, "quad", speedup, rate, n, cpu=cpu):
                 rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log)))
             log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, a JSON partner without physics "
                 "(the round trip alone)")
             floor = _floor_speed("mavlink_bridge.ardupilot_bench", 9002 + 10 * n,
-                                 _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n), gcs, window_s, log)
+                                 _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, cpu=cpu), gcs, window_s, log,
+                                 cpu=cpu)
             rows.append(Row("ArduCopter", "no-physics partner", rate, floor, float("nan")))
             for airframe in airframes:
                 log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, sitl run {airframe}")
                 params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
-                with SimDaemon(airframe, "ardupilot", n) as daemon:
-                    with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, [params]):
+                pin = [] if cpu is None else ["--cpu", str(cpu)]
+                with SimDaemon(airframe, "ardupilot", n, extra_args=pin) as daemon:
+                    with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, [params], cpu=cpu):
                         idle, hover = _measure(gcs, window_s, log)
                     daemon._process.stop()
                     rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
     return rows
 
 
-def _floor_speed(partner_module: str, port: int, autopilot, url: str, window_s: float, log) -> float:
+def _floor_speed(partner_module: str, port: int, autopilot, url: str, window_s: float, log,
+                 cpu: int | None = None) -> float:
     """The autopilot's idle speed against a partner without physics (``python -m partner_module
     --null-simulator port``: ardupilot_bench's or px4_bench's): what any simulator on the other end of
     its link can reach at most on this machine (it cannot take off: no hover). ``autopilot`` is the
     context manager that runs the autopilot."""
-    partner = subprocess.Popen([sys.executable, "-m", partner_module, "--null-simulator", str(port)], cwd=PROJECT)
+    partner = subprocess.Popen([sys.executable, "-m", partner_module, "--null-simulator", str(port)], cwd=PROJECT,
+                               preexec_fn=None if cpu is None else lambda: on_cpu(cpu))
     try:
         with autopilot:
             ap = AutopilotClient(url, timeout_s=120, log=lambda s: None)
@@ -236,14 +244,15 @@ def print_rows(rows: list[Row], log=print) -> None:
 
 
 def run(px4_build=None, arducopter=None, rates=(1200,), window_s: float = 10.0, airframes=AIRFRAMES,
-        log=print) -> list[Row]:
+        arducopter_cpu: int | None = None, log=print) -> list[Row]:
     """The side-by-side benchmark of every build given; prints the table, returns its rows."""
     rows: list[Row] = []
     log(f"tree {PROJECT} at {git_revision()}; start: {load()}")
     if arducopter is None:
         log("ArduCopter: skipped (no --arducopter BIN given)")
     else:
-        rows += bench_arducopter(arducopter, rates, window_s=window_s, airframes=airframes, log=log)
+        rows += bench_arducopter(arducopter, rates, window_s=window_s, airframes=airframes, cpu=arducopter_cpu,
+                                 log=log)
     if px4_build is None:
         log("PX4: skipped (no --px4-build DIR given)")
     else:

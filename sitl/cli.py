@@ -125,7 +125,7 @@ def cmd_bench(args) -> int:
         if args.arducopter and not (os.path.isfile(args.arducopter) and os.access(args.arducopter, os.X_OK)):
             raise ValueError(f"--arducopter {args.arducopter}: not an executable file (build/sitl/bin/arducopter)")
         run(args.px4_build, args.arducopter, rates=args.sim_rate or [1200], window_s=args.window,
-            airframes=args.airframe or ("quad_x", "tricopter"))
+            airframes=args.airframe or ("quad_x", "tricopter"), arducopter_cpu=args.arducopter_cpu)
         return 0
     from .bench import bench_all
     paths = [resolve_airframe_path(a) for a in args.airframe] if args.airframe else None
@@ -174,6 +174,8 @@ def add_bench(sub) -> None:
     real.add_argument("--sim-rate", type=options.ranged_int(50, 10000, "a physics rate in Hz"), action="append",
                       metavar="HZ",
                       help="ArduCopter SIM_RATE_HZ, both sides (repeatable; default 1200)")
+    real.add_argument("--arducopter-cpu", type=options.cpu, default=None, metavar="N",
+                      help="run every ArduCopter row's processes (ArduCopter, its partner, sitl run --cpu N) on CPU N")
     real.add_argument("--window", type=options.ranged_float(1.0, 3600.0, "seconds"), default=10.0,
                       help="wall seconds per speed measurement (default 10)")
     p.set_defaults(func=cmd_bench)

@@ -270,6 +270,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="PX4 lockstep: wall seconds to wait for the answer to a HIL_SENSOR before stepping on the "
                         "previous controls (default 0.05; a stand-in that always answers can wait longer, and a "
                         "loaded machine then cannot change the flight)")
+    p.add_argument("--cpu", type=options.cpu, default=None, metavar="N",
+                   help="serve from CPU N only (Linux), once compiled. With ArduCopter, start it on the same CPU "
+                        "(taskset -c N arducopter ...): their lockstep round trip is cheaper on one CPU "
+                        "(docs/performance.md)")
     p.add_argument("--sensor-seed", type=options.ranged_int(0, 2**32 - 1, "a seed"), default=0, metavar="N",
                    help="seed of the PX4 link's sensor noise (sitl/sensors.py; default 0)")
     from sitl.monitoring import add_monitoring_arguments
@@ -347,6 +351,8 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
     opened["link"] = link          # from here a stop signal closes the link instead
+    if args.cpu is not None:       # after the compile, which the second core shares (compile_ahead)
+        options.pin_to_cpu(args.cpu)
     pace = ("paced by the autopilot" if link.paces_itself else
             "as fast as the autopilot answers" if speed is None else f"at {speed:g}x real time")
     _log(f"{airframe.name} ({plant.fidelity}) for {args.autopilot}, {pace}; listening on "

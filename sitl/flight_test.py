@@ -49,6 +49,12 @@ def die_with_parent() -> None:
         _PRCTL(1, signal.SIGTERM)
 
 
+def on_cpu(number: int) -> None:
+    """preexec_fn: die_with_parent, and the child (every thread it starts) on CPU ``number`` only."""
+    die_with_parent()
+    os.sched_setaffinity(0, {number})
+
+
 try:
     _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
 except (OSError, AttributeError):           # not Linux: children outlive a killed parent
@@ -58,13 +64,13 @@ except (OSError, AttributeError):           # not Linux: children outlive a kill
 class _Process:
     """A subprocess whose output is kept (and echoed to a log file) by a reader thread."""
 
-    def __init__(self, argv, cwd=None, env=None, log_path: Path | None = None):
+    def __init__(self, argv, cwd=None, env=None, log_path: Path | None = None, cpu: int | None = None):
         self.argv = [str(a) for a in argv]
         self.lines: list[str] = []
         self._log = open(log_path, "w") if log_path else None
         self.proc = subprocess.Popen(self.argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                     preexec_fn=die_with_parent)
+                                     preexec_fn=die_with_parent if cpu is None else lambda: on_cpu(cpu))
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -115,9 +121,11 @@ class _Managed:
     log_name = "process.log"
     ready_line: str | None = None       # wait for this line on entering
     ready_timeout_s = 300.0             # a cold numba cache compiles for minutes on a loaded 2-core machine
+    cpu: int | None = None              # run it on this CPU only
 
     def __enter__(self):
-        self._process = _Process(self.argv, cwd=self.workdir, env=self.env, log_path=self.workdir / self.log_name)
+        self._process = _Process(self.argv, cwd=self.workdir, env=self.env, log_path=self.workdir / self.log_name,
+                                 cpu=self.cpu)
         if self.ready_line:
             self._process.wait_for_line(self.ready_line, self.ready_timeout_s)
         return self

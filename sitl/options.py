@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 PORT_MIN, PORT_MAX = 1, 65535
 SPEED_MIN, SPEED_MAX = 0.01, 1000.0   # speed factor: 100x slower .. 1000x faster than the wall clock
@@ -47,6 +48,30 @@ def ranged_float(low: float, high: float, what: str = "a number", low_open: bool
     parse.__name__ = what
     parse.numeric = True
     return parse
+
+
+def cpu(text: str) -> int:
+    """A CPU this process may run on (Linux affinity), for ``--cpu``."""
+    value = _parse(text, int, "a CPU number")
+    if not hasattr(os, "sched_getaffinity"):
+        raise argparse.ArgumentTypeError("CPU affinity is not available on this system")
+    allowed = sorted(os.sched_getaffinity(0))
+    if value not in allowed:
+        raise argparse.ArgumentTypeError(f"{value}: expected one of the CPUs this process may use, {allowed}")
+    return value
+
+
+cpu.numeric = True
+
+
+def pin_to_cpu(number: int) -> None:
+    """Every thread of this process on CPU ``number`` (Linux sets affinity a thread at a time; threads
+    started later inherit it from the one that starts them)."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), {number})
+        except ProcessLookupError:          # the thread ended meanwhile
+            pass
 
 
 def nonempty(text: str) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import ProcessOutput
 from mavlink_bridge.ardupilot_json import ArduPilotJsonLink, ardupilot_port
 from mavlink_bridge.fake_ardupilot import FakeArduPilot
 from sitl.airframe import load_airframe, resolve_airframe_path
@@ -135,3 +137,30 @@ def test_daemon_subprocess_flies_and_resets_when_arducopter_restarts(sitl_instan
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
     assert "ArduPilot restarted" in out
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="CPU affinity is Linux's")
+def test_sitl_run_cpu_serves_from_that_cpu_alone_and_flies(sitl_instances):
+    """`sitl run --cpu N` (to share ArduCopter's CPU): once listening, every thread of the daemon may
+    run on CPU N only, and a flight against it goes as without."""
+    cpu = max(os.sched_getaffinity(0))
+    n = sitl_instances.free("ardupilot")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", "run", "--airframe", "quad_x", "--autopilot", "ardupilot",
+                             "--instance", str(n), "--monitor-port", "0", "--no-log", "--cpu", str(cpu)], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    output = ProcessOutput(proc)
+    try:
+        assert output.read_until(rb"monitoring: ", 120.0), output.out
+        threads = list(Path(f"/proc/{proc.pid}/task").iterdir())
+        allowed = {t.name: re.search(r"Cpus_allowed_list:\s*(\S+)", (t / "status").read_text())[1] for t in threads}
+        assert len(allowed) >= 2 and set(allowed.values()) == {str(cpu)}, allowed   # the monitoring's receiver too
+        params = read_parm(parm_path(load_airframe(resolve_airframe_path("quad_x"))).read_text())
+        ap = FakeArduPilot(params, ("127.0.0.1", ardupilot_port(n)), frame_rate_hz=400)
+        record = ap.fly(altitude_m=2.0, hold_s=1.0, climb_m_s=1.0, descent_m_s=1.0, timeout_s=30.0)
+        ap.close()
+        alt = -(np.array(record.position)[:, 2] - record.position[0][2])
+        assert 1.8 < alt.max() < 2.4 and abs(alt[-1]) < 0.02
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, (output.out + rest).decode()
