@@ -14,6 +14,7 @@ import argparse
 import sys
 import time
 
+import sitl  # noqa: F401  (first: it sets NUMBA_CACHE_DIR, which numba reads once, when it is imported)
 from numba.core import event
 
 
