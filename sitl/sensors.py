@@ -592,22 +592,29 @@ def sensor_step(time_us, inputs, params, state):
             if faults[g, F_OFF] != 0.0:
                 has &= ~bit
             elif faults[g, F_STUCK] != 0.0 and bits & bit:
-                values[3 * g:3 * g + 3] = held[3 * g:3 * g + 3]
+                for k in range(3 * g, 3 * g + 3):
+                    values[k] = held[k]
     if gps:
         if faults[FAULT_GPS, F_OFF] != 0.0:
             gps = False
         elif faults[FAULT_GPS, F_STUCK] != 0.0 and bits & HELD_FIX:
-            state.fix[:] = state.held_fix
+            for k in range(state.fix.size):
+                state.fix[k] = state.held_fix[k]
             clock[C_FIX_TIME] = clock[C_HELD_FIX_TIME]
-    held[0:6] = values[0:6]            # every group's latest sample, for a stuck fault
+    # every group's latest sample, for a stuck fault. Element loops, not slice copies: a slice copy
+    # compiles numba's shape-mismatch message (3.5 s of a cold start's critical path)
+    for k in range(6):
+        held[k] = values[k]
     bits |= HAS_ACCEL | HAS_GYRO
     for g in (2, 3):
         if has & (1 << g):
-            held[3 * g:3 * g + 3] = values[3 * g:3 * g + 3]
+            for k in range(3 * g, 3 * g + 3):
+                held[k] = values[k]
             bits |= 1 << g
     result = has
     if gps:
-        state.held_fix[:] = state.fix
+        for k in range(state.fix.size):
+            state.held_fix[k] = state.fix[k]
         clock[C_HELD_FIX_TIME] = clock[C_FIX_TIME]
         bits |= HELD_FIX
         result |= HAS_FIX
