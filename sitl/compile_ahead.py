@@ -136,8 +136,9 @@ def start(airframe_path, fidelity: str, link: str | None) -> CompileAhead:
 
 
 def _compile_propulsion(airframe, fidelity: str) -> None:
-    """advance_<level> as the step kernel calls it (the same array types), and the trim's
-    sector_average (the fake PX4 trims its hover at these levels)."""
+    """advance_<level> as the step kernel calls it (the same array types). The hover trim's
+    sector_average is left to the demo's main process (its fake PX4 trims its hover, and no other
+    run needs it), which has time for it while this process builds the link."""
     import numpy as np
 
     from . import propulsion
@@ -149,7 +150,6 @@ def _compile_propulsion(airframe, fidelity: str) -> None:
     advance = propulsion.advance_averaged if level == propulsion.AVERAGED else propulsion.advance_switching
     advance(propulsion.initial_drive_state(model), propulsion.initial_battery_state(model), np.zeros(n),
             np.zeros(n), 1e-4, model.drive_params, model.battery_params, model.table, np.zeros(2 * n + 4))
-    propulsion.sector_average(0.5, 16.0, 1.0, 0.1, 1e-4, 1e-3, 0.0, 0.0, 200)
 
 
 def _compile_link(airframe, fidelity: str, link: str) -> None:

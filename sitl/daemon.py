@@ -407,6 +407,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         from mavlink_bridge.fake_px4 import FakePx4, demo_mission
         from mavlink_bridge.px4 import Px4Link
         from sitl.plant import Plant
+        from sitl.reference_controller import ReferenceController
         from sitl.readout import Readout
         from sitl.sensors import Home, SensorSuite
 
@@ -418,6 +419,7 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
         plant.warm_up()
         if monitoring_args is not None:
             Readout(plant).take()           # the monitoring's readout compiles while the second core does the link
+        controller = ReferenceController(airframe)   # its hover trim compiles here too (sector_average)
         ahead.wait("link")
     link = Px4Link(airframe, port=port, home=home, log=log, plant=plant)
     monitoring = None
@@ -452,7 +454,8 @@ def run_demo(airframe_path, *, speed: float | None = 1.0, mission=None, port: in
 
     thread = threading.Thread(target=serve, name="sitl-daemon", daemon=True)
     thread.start()
-    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log, **(fake_kw or {}))
+    fake = FakePx4(airframe, mission, port=link.transport.address[1], notify=log, controller=controller,
+                   **(fake_kw or {}))
     failure = None
     try:
         flight = fake.run(timeout_s=600.0)
