@@ -291,10 +291,11 @@ class MonitorLink:
             self.mav.seq = (self.mav.seq + 1) % 256
             self._emit((frame,), to)
 
-    def _emit(self, frames, to=None) -> None:
-        """Frames into the .tlog and out (under _send_lock: the sequence numbers are the receiver thread's too)."""
+    def _emit(self, frames, to=None, sim_us: int | None = None) -> None:
+        """Frames into the .tlog (stamped with sim_us, default the latest step's) and out (under
+        _send_lock: the sequence numbers are the receiver thread's too)."""
         if self.tlog is not None:
-            self.tlog(frames, self._sim_us())
+            self.tlog(frames, self._sim_us() if sim_us is None else sim_us)
         for addr in ([to] if to is not None else self.peers + self.targets):
             for frame in frames:
                 try:
@@ -310,6 +311,13 @@ class MonitorLink:
         """The state after a step (the plant's readout, sitl.readout; daemon thread): send every
         stream that is due in sim time, packed and written to the .tlog together. ``next_stream_us``
         is then the earliest sim time a stream is due again."""
+        due_names = self.due_streams(time_us, values)
+        if due_names:
+            self.send_streams(due_names, time_us, values)
+
+    def due_streams(self, time_us: int, values) -> list[str]:
+        """publish's schedule without the sending: the streams due at this sim time (their next
+        times and ``next_stream_us`` moved on), for ``send_streams`` now or on another thread."""
         t = time_us
         if t < self._last_sim_us:             # the plant was reset: streams start over
             for s in self.streams.values():
@@ -318,7 +326,7 @@ class MonitorLink:
         self._last = (t, values)
         self._last_sim_us = t
         if t < self.next_stream_us and not self._once:
-            return
+            return []
         due_names = []
         earliest = NEVER_US
         for name, s in self.streams.items():
@@ -331,17 +339,18 @@ class MonitorLink:
             if s.interval_us > 0 and s.next_us < earliest:
                 earliest = s.next_us
         self.next_stream_us = earliest
-        if due_names:
-            self._send_streams(due_names, t, values)
+        return due_names
 
-    def _send_streams(self, names, t: int, v) -> None:
+    def send_streams(self, names, t: int, v) -> None:
+        """The frames of the streams ``names`` at sim time t from the readout v: sent, and into the
+        .tlog stamped with t."""
         if self.tlog is None and not self.peers and not self.targets:
             return                             # nobody to tell: skip the packing
         with self._send_lock:
             frames = []
             for name in names:
                 frames += self._stream_frames[name](t, v)
-            self._emit(frames)
+            self._emit(frames, sim_us=t)
         if "HEARTBEAT" in names:
             self._last_heartbeat_wall = time.monotonic()
 
@@ -473,7 +482,7 @@ class MonitorLink:
                     continue
                 self._datagram(data, addr)
             if time.monotonic() - self._last_heartbeat_wall > 1.0:
-                self._send_streams(("HEARTBEAT",), *self._last)
+                self.send_streams(("HEARTBEAT",), *self._last)
 
     def _datagram(self, data: bytes, addr) -> None:
         parser = _SigningParser(None)

@@ -36,7 +36,8 @@ HOVER_ALTITUDE_M = 5.0
 PX4_SIH_AUTOSTART = "10040"        # sihsim_quadx
 AIRFRAMES = ("quad_x", "tricopter")
 STOP_LINE = re.compile(r"stopped after (\d+) steps, ([\d.]+) s of sim time in ([\d.]+) s; "
-                       r"CPU per step: link ([\d.]+) us .*plant ([\d.]+) us, monitoring ([\d.]+) us")
+                       r"CPU per step: link ([\d.]+) us .*plant ([\d.]+) us, monitoring ([\d.]+) us"
+                       r".*?\+ ([\d.]+) us on its writer thread")
 
 
 @dataclass
@@ -49,6 +50,7 @@ class Row:
     link_us: float | None = None   # the daemon's stop line
     plant_us: float | None = None
     monitoring_us: float | None = None
+    writer_us: float | None = None  # the monitoring's writer thread (off the step's path)
     note: str = ""
 
 
@@ -87,12 +89,14 @@ def _measure(url: str, window_s: float, log) -> tuple[float, float]:
         ap.close()
 
 
-def _daemon_figures(daemon: SimDaemon) -> tuple[float | None, float | None, float | None]:
+def _daemon_figures(daemon: SimDaemon) -> tuple[float | None, float | None, float | None, float | None]:
+    """The stop line's link, plant and monitoring CPU a step on the daemon thread, and the
+    monitoring writer thread's."""
     for line in reversed(daemon.output):
         m = STOP_LINE.search(line)
         if m:
-            return float(m.group(4)), float(m.group(5)), float(m.group(6))
-    return None, None, None
+            return float(m.group(4)), float(m.group(5)), float(m.group(6)), float(m.group(7))
+    return None, None, None, None
 
 
 class _ArduCopter(_Managed):
@@ -230,7 +234,7 @@ def load() -> str:
 
 def print_rows(rows: list[Row], log=print) -> None:
     log(f"{'autopilot':10s} {'physics':22s} {'rate':>5s} {'idle':>7s} {'hover':>7s} {'ratio idle/hover':>17s} "
-        f"{'link us':>8s} {'plant us':>8s} {'monitoring us':>13s}")
+        f"{'link us':>8s} {'plant us':>8s} {'monitoring us':>13s} {'writer us':>9s}")
     builtin = {}
     for r in rows:
         if r.physics.startswith("built-in"):
@@ -240,7 +244,8 @@ def print_rows(rows: list[Row], log=print) -> None:
             f"{r.idle_speed / ref.idle_speed:.2f} / {r.hover_speed / ref.hover_speed:.2f}"
         fmt = lambda v: "" if v is None else f"{v:.1f}"  # noqa: E731
         log(f"{r.autopilot:10s} {r.physics:22s} {r.rate_hz or '':>5} {r.idle_speed:6.1f}x {r.hover_speed:6.1f}x "
-            f"{ratio:>17s} {fmt(r.link_us):>8s} {fmt(r.plant_us):>8s} {fmt(r.monitoring_us):>13s}")
+            f"{ratio:>17s} {fmt(r.link_us):>8s} {fmt(r.plant_us):>8s} {fmt(r.monitoring_us):>13s} "
+            f"{fmt(r.writer_us):>9s}")
 
 
 def run(px4_build=None, arducopter=None, rates=(1200,), window_s: float = 10.0, airframes=AIRFRAMES,

@@ -376,7 +376,8 @@ def _serve(args: argparse.Namespace, stop: threading.Event, opened: dict) -> int
     _log(f"stopped after {stats.steps} steps, {stats.sim_us / 1e6:.1f} s of sim time in {stats.wall_s:.1f} s; "
          f"CPU per step: link {stats.link_s * per_step_us:.1f} us (receive, decode, sensors, encode, send), "
          f"plant {stats.plant_s * per_step_us:.1f} us, monitoring {stats.monitoring_s * per_step_us:.1f} us "
-         "(truth log, MAVLink stream, parameters)")
+         f"(truth log, MAVLink stream, parameters) + {monitoring.writer_cpu_s * per_step_us:.1f} us on its "
+         "writer thread")
     _log(refusal_line(link, monitoring.monitor))
     return 0
 

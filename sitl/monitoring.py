@@ -20,14 +20,20 @@ run keeps each step's plant in a snapshot ring (sitl.snapshots) and ends at ``ne
 first call, gusts, a scenario event), at a full ring, or one step after a PARAM_SET or command came
 in over MAVLink (``wake_with``: the receiver thread sets the ring's flag, and no parameter poll is
 due then); ``take_snapshot`` then sends and writes, for each due step but the last, what a call at
-that step would have.
+that step would have. While the ring is kept, the sending and writing (the streams' packing, the
+.tlog and the CSV rows: most of a call's time) runs on a writer thread of its own, in step order,
+while the daemon thread serves the next steps in compiled code (which holds no GIL): the daemon
+thread only takes the readout and works out what is due (``_Writer``).
 """
 from __future__ import annotations
 
 import argparse
 import ipaddress
 import os
+import queue
 import socket
+import threading
+import time
 
 from . import options
 from .truth_log import DEFAULT_MAX_MB, TruthLog, make_log_dir
@@ -124,6 +130,52 @@ def _address(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+class _Writer:
+    """The monitoring's output on a thread of its own: for each step handed over (sim time, readout,
+    the streams due, whether a truth-log row is due), in order, the streams sent and the row written.
+    ``cpu_s`` is the thread's CPU once it has been closed."""
+
+    def __init__(self, monitor, truth_log, log):
+        self.monitor, self.truth_log, self.log = monitor, truth_log, log
+        self.cpu_s = 0.0
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="monitoring-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, time_us: int, values, streams, row: bool) -> None:
+        self._queue.put((time_us, values, streams, row))
+
+    def _run(self) -> None:
+        start = time.thread_time()
+        failed = False
+        while (item := self._queue.get()) is not None:
+            if isinstance(item, threading.Event):
+                item.set()
+                continue
+            t, values, streams, row = item
+            try:
+                if streams:
+                    self.monitor.send_streams(streams, t, values)
+                if row:
+                    self.truth_log.write_row(t, values)
+            except Exception as e:          # said once; the vehicle flies on
+                if not failed:
+                    self.log(f"monitoring: cannot send or log the step at t {t * 1e-6:.3f} s: {type(e).__name__}: {e}")
+                failed = True
+        self.cpu_s = time.thread_time() - start
+
+    def drain(self) -> None:
+        """Once everything handed over so far is sent and written."""
+        done = threading.Event()
+        self._queue.put(done)
+        done.wait()
+
+    def close(self) -> None:
+        """Once everything handed over is sent and written."""
+        self._queue.put(None)
+        self._thread.join()
+
+
 class Monitoring:
     """The on_step callback and what it drives (module docstring)."""
 
@@ -175,6 +227,8 @@ class Monitoring:
             self._event(0, name, value, "command line")
         self._last_us: int | None = None
         self._wake = None                     # a snapshot ring's wake flag (wake_with)
+        self._writer: _Writer | None = None   # while a snapshot ring is kept (wake_with)
+        self.writer_cpu_s = 0.0               # the writer threads' CPU so far
         self.next_due_us = 0                  # sitl.daemon.run_loop calls in from this sim time on
         truth = plant.truth()                 # the first step already flies in the configured wind
         plant.set_wind(self.wind.step(truth.time_us, 0.0, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
@@ -191,6 +245,9 @@ class Monitoring:
         t = self.plant.time_us
         if self._wake is not None:
             self._wake[0] = 0                 # before taking what is pending: a later one wakes again
+        if self._writer is not None and (self.table.has_pending or self.scenario is not None
+                                         and self.scenario.next_time_us <= t):
+            self._writer.drain()              # the steps before a change are sent as they were (ESC_INFO reads plant.faults)
         applied, problems = self.table.apply_pending()
         for name, value in applied:
             self._event(t, name, value, "MAVLink PARAM_SET")
@@ -214,32 +271,51 @@ class Monitoring:
         if changed or s.gust_amplitude_m_s > 0.0 or s.turbulence_w20_m_s > 0.0:   # a steady wind stays as set
             truth = self.plant.truth() if truth is None else truth
             self.plant.set_wind(self.wind.step(t, dt_s, -float(truth.position_ned_m[2]), truth.velocity_ned_m_s))
-        values = self.readout.take()
-        self.monitor.publish(t, values)
-        if self.truth_log:
-            self.truth_log.record(t, values)
-        self.next_due_us = self._next_due_us(t)
+        self._emit(t, self.readout.take())
 
     def take_snapshot(self, buffer, t: int) -> None:
         """A step of a serving run before its last (sitl.snapshots: ``buffer`` is the plant after the
         step that ended at sim time t): its streams and truth-log row, as a call at that step would
         have sent and written them. Nothing was there to apply: a scenario event or gusts end the run
         at their step (next_wake_us), a parameter or command from the monitoring link at the next."""
-        values = self.readout.take_snapshot(buffer, t)
         self._last_us = t
-        self.monitor.publish(t, values)
-        if self.truth_log:
-            self.truth_log.record(t, values)
+        self._emit(t, self.readout.take_snapshot(buffer, t))
+
+    def _emit(self, t: int, values) -> None:
+        """The streams and truth-log row due at sim time t sent and written, here or by the writer
+        thread; the next due time."""
+        streams = self.monitor.due_streams(t, values)
+        row = self.truth_log is not None and self.truth_log.row_due(t)
+        if self._writer is not None:
+            if streams or row:
+                self._writer.put(t, values, streams, row)
+        else:
+            if streams:
+                self.monitor.send_streams(streams, t, values)
+            if row:
+                self.truth_log.write_row(t, values)
         self.next_due_us = self._next_due_us(t)
 
     def wake_with(self, flag) -> None:
         """While a snapshot ring is kept (sitl.snapshots): set ``flag[0]`` when the monitoring link
-        receives a parameter or a command, so that the serving run ends after its step; ``None``: stop."""
+        receives a parameter or a command, so that the serving run ends after its step; ``None``: stop.
+        Meanwhile the streams and truth-log rows are sent and written by a writer thread (_Writer);
+        stopping waits until it has done everything handed to it."""
         def wake():
             flag[0] = 1
 
         self._wake = flag
         self.monitor.on_request = None if flag is None else wake
+        if flag is None:
+            self._close_writer()
+        elif self._writer is None:
+            self._writer = _Writer(self.monitor, self.truth_log, self.log)
+
+    def _close_writer(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self.writer_cpu_s += self._writer.cpu_s
+            self._writer = None
 
     @property
     def next_wake_us(self) -> int:
@@ -268,6 +344,7 @@ class Monitoring:
         return self.truth_log.dir if self.truth_log else None
 
     def close(self) -> None:
+        self._close_writer()
         self.monitor.close()
         if self.truth_log:
             self.truth_log.close()

@@ -150,6 +150,11 @@ class ParamTable:
             self._values[name] = v
         return v
 
+    @property
+    def has_pending(self) -> bool:
+        """Whether a request waits for apply_pending."""
+        return bool(self._pending)
+
     def apply_pending(self) -> tuple[list[tuple[str, float]], list[str]]:
         """Apply queued requests in order. Returns (applied (name, value) pairs, messages for any an
         apply callback refused; that parameter then goes back to its previous value)."""

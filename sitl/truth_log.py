@@ -157,17 +157,27 @@ class TruthLog:
     def record(self, time_us: int, values) -> None:
         """A CSV row if one is due at this sim time (rows restart after a plant reset); values: the
         plant's readout (sitl.readout), whose head is the row after time_s."""
+        if self.row_due(time_us):
+            self.write_row(time_us, values)
+
+    def row_due(self, time_us: int) -> bool:
+        """record's schedule without the writing: whether a row is due at this sim time (the next
+        row's time moved on), for ``write_row`` now or on another thread."""
         t = time_us
         if t < self._last_us:
             self._next_us = 0
         self._last_us = t
         if self.closed or self.stopped or t < self._next_us:
-            return
+            return False
         # on the sim clock's grid of the interval, as the monitoring streams are: the rows then fall
         # on the steps the daemon calls in anyway (a row half an interval off the streams' grid
         # doubled the monitoring calls, on the step's critical path)
         self._next_us = (t // self.interval_us + 1) * self.interval_us if self.interval_us else t
-        self._write_line(self._row_format % (t * 1e-6, *values[:self._n_values]), t)
+        return True
+
+    def write_row(self, time_us: int, values) -> None:
+        """The CSV row of sim time time_us from the readout values."""
+        self._write_line(self._row_format % (time_us * 1e-6, *values[:self._n_values]), time_us)
 
     def close(self) -> None:
         with self._lock:

@@ -93,7 +93,10 @@ class LockstepMonitoring(Monitoring):
         super().__call__(truth)
 
 
-def fly(tmp_path, name: str, every_step: bool, scenario: str = "", param: bool = False):
+def fly(tmp_path, name: str, every_step: bool, scenario: str = "", param: bool = False, rates=None,
+        send_delay_s: float = 0.0):
+    """A flight of STEPS; ``send_delay_s``: each packing of the streams takes that much longer (a
+    monitoring writer thread falling behind the steps). ``monitoring.senders``: the threads that packed."""
     airframe = load_airframe(resolve_airframe_path("tricopter"))
     home = Home()
     plant = Plant(airframe, home_altitude_m=home.alt_m)
@@ -105,7 +108,16 @@ def fly(tmp_path, name: str, every_step: bool, scenario: str = "", param: bool =
         scenario_file = tmp_path / f"{name}.scenario"
         scenario_file.write_text(scenario)
     monitoring = LockstepMonitoring(plant, port=0, home=home, link=link, scenario=scenario_file, log_dir=tmp_path / name,
-                            log_rate_hz=50.0, log=lambda s: None)
+                            log_rate_hz=50.0, rates=rates, log=lambda s: None)
+    send, monitoring.senders = monitoring.monitor.send_streams, set()
+
+    def timed_send(names, t, v):
+        if names != ("HEARTBEAT",):       # not the receiver thread's wall-clock heartbeat
+            monitoring.senders.add(threading.current_thread().name)
+        time.sleep(send_delay_s)
+        send(names, t, v)
+
+    monitoring.monitor.send_streams = timed_send
     px4 = monitoring.px4 = Px4StandIn(link.transport.address, monitoring.monitor if param else None)
     runs: list[int] = []
     serve = link.exchange
@@ -162,6 +174,24 @@ def test_the_ring_writes_what_a_monitoring_called_every_step_wrote(tmp_path):
     assert [round(e["time_s"] * 1e6) for e in ring_events] == [1_000_000, 1_000_000, 2_204_000]   # at their steps
     # the wind reached the plant at the same step: PX4 got the same bytes
     assert bytes(ring_px4.received) == bytes(every_px4.received)
+    # with the ring, the streams were packed on the monitoring's writer thread, not the daemon's
+    assert ring.senders == {"monitoring-writer"} and every.senders == {threading.current_thread().name}
+
+
+def test_a_fault_reaches_the_streams_at_its_step_when_the_writer_lags(tmp_path):
+    # ESC_INFO (motor failed flags, read from plant.faults when packed) at every due step; the
+    # writer 2 ms behind for each of them, so that steps before the failure are still unsent when
+    # the scenario fails the motor: they must go out as they were
+    rates = {"ESC_INFO": 50.0}
+    scenario = "1.0 SIM_MOT2_FAIL=1\n"
+    ring, _, _, _, _ = fly(tmp_path, "ring", False, scenario, rates=rates, send_delay_s=0.002)
+    every, _, _, _, _ = fly(tmp_path, "every", True, scenario, rates=rates)
+    frames, expected = tlog_frames(ring), tlog_frames(every)
+    # ESC_INFO's failure_flags (uint16[4] after time_usec, error_count[4] and counter in the wire order)
+    flags = [(t, payload[26:34]) for t, msgid, payload in expected if msgid == 290]
+    failed_from = min(t for t, f in flags if f != flags[0][1])
+    assert len(flags) > 150 and failed_from == 1_000_000
+    assert frames == expected
 
 
 def test_a_param_set_ends_the_run_at_the_next_step(tmp_path):

@@ -40,12 +40,13 @@ def main(argv=None) -> int:
                 finally:
                     gcs.close()
             daemon._process.stop()
-            link, plant, monitoring = _daemon_figures(daemon)
+            link, plant, monitoring, writer = _daemon_figures(daemon)
     if link is None:
         print("no stop line from the daemon:", *daemon.output[-5:], sep="\n  ", file=sys.stderr)
         return 1
     print(f"{a.airframe}: {speed:.1f}x real time idle; CPU per step: link {link:.1f} + plant {plant:.1f} + "
-          f"monitoring {monitoring:.1f} = {link + plant + monitoring:.1f} us; {start} -> {load()}")
+          f"monitoring {monitoring:.1f} = {link + plant + monitoring:.1f} us on the daemon thread, + {writer:.1f} us "
+          f"on the monitoring's writer thread; {start} -> {load()}")
     return 0
 
 
