@@ -13,6 +13,8 @@ import math
 import time
 
 import numpy as np
+
+import sitl  # noqa: F401  (before numba: it sets NUMBA_CACHE_DIR, which numba reads when it is imported)
 from numba import njit
 
 from sitl import propulsion
