@@ -153,11 +153,11 @@ class _Writer:
                 item.set()
                 continue
             t, values, streams, row = item
-            try:
-                if streams:
-                    self.monitor.send_streams(streams, t, values)
+            try:                            # the row first: a stream that cannot be sent does not cost it
                 if row:
                     self.truth_log.write_row(t, values)
+                if streams:
+                    self.monitor.send_streams(streams, t, values)
             except Exception as e:          # said once; the vehicle flies on
                 if not failed:
                     self.log(f"monitoring: cannot send or log the step at t {t * 1e-6:.3f} s: {type(e).__name__}: {e}")

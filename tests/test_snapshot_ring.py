@@ -205,3 +205,29 @@ def test_a_param_set_ends_the_run_at_the_next_step(tmp_path):
     assert event_us in (px4.param_sent_us + link.step_us, px4.param_sent_us)
     assert max(runs) == link.snapshots.capacity        # the ring was in use: without the flag, up to 25 steps late
     assert monitoring.plant.wind_ned[0] != 0.0 or monitoring.plant.wind_ned[1] != 0.0
+
+
+def test_a_stream_the_writer_cannot_send_is_said_once_and_costs_no_truth_log_row(tmp_path):
+    airframe = load_airframe(resolve_airframe_path("tricopter"))
+    plant = Plant(airframe)
+    plant.warm_up()
+    plant.reset()
+    said: list[str] = []
+    monitoring = Monitoring(plant, port=0, log_dir=tmp_path, log_rate_hz=50.0, log=said.append)
+
+    def broken(names, t, v):
+        if names != ("HEARTBEAT",):       # the receiver thread's wall-clock heartbeat goes on
+            raise RuntimeError("no route")
+
+    monitoring.monitor.send_streams = broken
+    monitoring.wake_with(np.zeros(1, np.int64))          # as run_loop does while it keeps a ring
+    for k in range(50):                                  # 50 steps of 4 ms: the first, then 50 Hz
+        t = 4000 * (k + 1)
+        if t >= monitoring.next_due_us:
+            monitoring.take_snapshot(plant._buffer, t)
+    monitoring.wake_with(None)
+    monitoring.close()
+    rows = (monitoring.log_dir / CSV_NAME).read_text().splitlines()[1:]
+    assert [round(float(r.split(",")[0]), 3) for r in rows] == [0.004] + [round(0.02 * (k + 1), 3) for k in range(10)]
+    assert [s for s in said if "cannot send or log" in s] == \
+        ["monitoring: cannot send or log the step at t 0.004 s: RuntimeError: no route"]
