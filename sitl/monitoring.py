@@ -42,6 +42,8 @@ from .wind import Wind
 DEFAULT_LOG_BASE = "runs"           # ignored by git (.gitignore)
 KEY_ENV = "SITL_MONITOR_KEY"
 PARAM_POLL_US = 20_000              # sim time within which a PARAM_SET over MAVLink takes effect
+WRITER_BACKLOG = 1000               # steps handed to the writer thread and not yet written, at most
+                                    # (20 s of sim time at 50 Hz): beyond it the daemon thread waits
 NEVER_US = 2 ** 62
 
 
@@ -143,6 +145,10 @@ class _Writer:
         self._thread.start()
 
     def put(self, time_us: int, values, streams, row: bool) -> None:
+        """One step to send and write; if WRITER_BACKLOG are waiting (a slow disk, a stalled
+        writer), first wait until they are done, so that the backlog's memory stays bounded."""
+        if self._queue.qsize() >= WRITER_BACKLOG:
+            self.drain()
         self._queue.put((time_us, values, streams, row))
 
     def _run(self) -> None:
@@ -284,16 +290,15 @@ class Monitoring:
     def _emit(self, t: int, values) -> None:
         """The streams and truth-log row due at sim time t sent and written, here or by the writer
         thread; the next due time."""
-        streams = self.monitor.due_streams(t, values)
-        row = self.truth_log is not None and self.truth_log.row_due(t)
-        if self._writer is not None:
+        if self._writer is None:
+            self.monitor.publish(t, values)
+            if self.truth_log:
+                self.truth_log.record(t, values)
+        else:
+            streams = self.monitor.due_streams(t, values)
+            row = self.truth_log is not None and self.truth_log.row_due(t)
             if streams or row:
                 self._writer.put(t, values, streams, row)
-        else:
-            if streams:
-                self.monitor.send_streams(streams, t, values)
-            if row:
-                self.truth_log.write_row(t, values)
         self.next_due_us = self._next_due_us(t)
 
     def wake_with(self, flag) -> None:

@@ -231,3 +231,31 @@ def test_a_stream_the_writer_cannot_send_is_said_once_and_costs_no_truth_log_row
     assert [round(float(r.split(",")[0]), 3) for r in rows] == [0.004] + [round(0.02 * (k + 1), 3) for k in range(10)]
     assert [s for s in said if "cannot send or log" in s] == \
         ["monitoring: cannot send or log the step at t 0.004 s: RuntimeError: no route"]
+
+
+def test_the_writer_backlog_is_bounded_when_the_writer_is_slow(tmp_path, monkeypatch):
+    from sitl import monitoring as monitoring_module
+    monkeypatch.setattr(monitoring_module, "WRITER_BACKLOG", 5)
+    airframe = load_airframe(resolve_airframe_path("tricopter"))
+    plant = Plant(airframe)
+    plant.warm_up()
+    plant.reset()
+    monitoring = Monitoring(plant, port=0, log_dir=tmp_path, log_rate_hz=50.0, log=lambda s: None)
+    write_row = monitoring.truth_log.write_row
+
+    def slow_row(t, values):
+        time.sleep(0.005)
+        write_row(t, values)
+
+    monitoring.truth_log.write_row = slow_row
+    monitoring.wake_with(np.zeros(1, np.int64))
+    backlog = []
+    for k in range(200):                                 # 0.8 s: the first step, then 40 rows at 50 Hz
+        t = 4000 * (k + 1)
+        if t >= monitoring.next_due_us:
+            monitoring.take_snapshot(plant._buffer, t)
+            backlog.append(monitoring._writer._queue.qsize())
+    monitoring.wake_with(None)
+    monitoring.close()
+    assert max(backlog) <= 5 + 1 and max(backlog) >= 5      # it filled up, and no further
+    assert len((monitoring.log_dir / CSV_NAME).read_text().splitlines()) == 1 + 41   # nothing lost
