@@ -35,6 +35,7 @@ from sitl.instances import reserve
 HOVER_ALTITUDE_M = 5.0
 PX4_SIH_AUTOSTART = "10040"        # sihsim_quadx
 AIRFRAMES = ("quad_x", "tricopter")
+PX4_STEP_US = 4000                 # PX4's lockstep step over the simulator link (HIL_SENSOR at 250 Hz)
 STOP_LINE = re.compile(r"stopped after (\d+) steps, ([\d.]+) s of sim time in ([\d.]+) s; "
                        r"CPU per step: link ([\d.]+) us .*plant ([\d.]+) us, monitoring ([\d.]+) us"
                        r".*?\+ ([\d.]+) us on its writer thread")
@@ -54,21 +55,56 @@ class Row:
     note: str = ""
 
 
-def _speed(ap: AutopilotClient, window_s: float) -> float:
-    """Sim time over wall time across window_s (the autopilot's time_boot_ms)."""
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) of a running process, from /proc/PID/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuShare:
+    """The CPU of named processes (every thread) per step_us of sim time over a window of ``_speed``:
+    on a 2-core machine that the autopilot nearly fills, the speed is the cores over their sum."""
+
+    def __init__(self, pids: dict[str, int], step_us: float):
+        self.pids, self.step_us = pids, step_us
+        self.per_step_us: dict[str, float] = {}
+
+    def start(self) -> None:
+        self._start = {name: process_cpu_s(pid) for name, pid in self.pids.items()}
+
+    def stop(self, sim_s: float) -> None:
+        steps = max(sim_s * 1e6 / self.step_us, 1.0)
+        self.per_step_us = {name: (process_cpu_s(pid) - self._start[name]) / steps * 1e6
+                            for name, pid in self.pids.items()}
+
+    def __str__(self) -> str:
+        return (f"CPU per {self.step_us / 1000:.4g} ms of sim time: "
+                + ", ".join(f"{name} {us:.0f} us" for name, us in self.per_step_us.items()))
+
+
+def _speed(ap: AutopilotClient, window_s: float, cpu: CpuShare | None = None) -> float:
+    """Sim time over wall time across window_s (the autopilot's time_boot_ms); ``cpu`` is read over
+    the same window."""
     ap.pump(0.5)
     t0, b0 = time.monotonic(), ap.last["GLOBAL_POSITION_INT"].time_boot_ms
+    if cpu is not None:
+        cpu.start()
     while time.monotonic() < t0 + window_s:
         ap.pump(0.2)
-    return (ap.last["GLOBAL_POSITION_INT"].time_boot_ms - b0) * 1e-3 / (time.monotonic() - t0)
+    sim_s = (ap.last["GLOBAL_POSITION_INT"].time_boot_ms - b0) * 1e-3
+    if cpu is not None:
+        cpu.stop(sim_s)
+    return sim_s / (time.monotonic() - t0)
 
 
-def _measure(url: str, window_s: float, log) -> tuple[float, float]:
+def _measure(url: str, window_s: float, log, cpu: CpuShare | None = None) -> tuple[float, float]:
+    """Idle and hover speeds; with ``cpu``, each one's log line gives the processes' CPU a step."""
+    said = (lambda: f" ({cpu})") if cpu is not None else (lambda: "")
     ap = AutopilotClient(url, timeout_s=120, log=lambda s: None)
     try:
         ap.wait_ready(timeout_s=300)
-        idle = _speed(ap, window_s)
-        log(f"    idle {idle:.1f}x; arming")
+        idle = _speed(ap, window_s, cpu)
+        log(f"    idle {idle:.1f}x{said()}; arming")
         for attempt in range(5):   # at 20-100x the GCS stream can drop a PARAM_VALUE or COMMAND_ACK: ask again
             try:
                 # the auto-disarm on the ground (10 s of sim time) is a fraction of a second of wall time here
@@ -82,8 +118,8 @@ def _measure(url: str, window_s: float, log) -> tuple[float, float]:
         else:                      # the idle figure stands; the row shows no hover figure (nan)
             log("    no take-off after 5 attempts: no hover figure")
             return idle, float("nan")
-        hover = _speed(ap, window_s)
-        log(f"    hover {hover:.1f}x")
+        hover = _speed(ap, window_s, cpu)
+        log(f"    hover {hover:.1f}x{said()}")
         return idle, hover
     finally:
         ap.close()
@@ -138,8 +174,9 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
         gcs = f"udpin:127.0.0.1:{14550 + 10 * n}"
         for rate in rates:
             log(f"ArduCopter --model quad --speedup {speedup:g}, SIM_RATE_HZ {rate} (instance {n}{where})")
-            with _ArduCopter(binary, "quad", speedup, rate, n, cpu=cpu):
-                rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log)))
+            with _ArduCopter(binary, "quad", speedup, rate, n, cpu=cpu) as ap:
+                share = CpuShare({"arducopter": ap.pid}, 1e6 / rate)
+                rows.append(Row("ArduCopter", "built-in quad", rate, *_measure(gcs, window_s, log, share)))
             log(f"ArduCopter --model JSON --speedup {speedup:g}, SIM_RATE_HZ {rate}, a JSON partner without physics "
                 "(the round trip alone)")
             floor = _floor_speed("mavlink_bridge.ardupilot_bench", 9002 + 10 * n,
@@ -151,8 +188,9 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
                 params = PROJECT / "ardupilot_params" / f"{airframe}.parm"
                 pin = [] if cpu is None else ["--cpu", str(cpu)]
                 with SimDaemon(airframe, "ardupilot", n, extra_args=pin) as daemon:
-                    with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, [params], cpu=cpu):
-                        idle, hover = _measure(gcs, window_s, log)
+                    with _ArduCopter(binary, "JSON:127.0.0.1", speedup, rate, n, [params], cpu=cpu) as ap:
+                        share = CpuShare({"arducopter": ap.pid, "daemon": daemon.pid}, 1e6 / rate)
+                        idle, hover = _measure(gcs, window_s, log, share)
                     daemon._process.stop()
                     rows.append(Row("ArduCopter", f"sitl run {airframe}", rate, idle, hover, *_daemon_figures(daemon)))
     return rows
@@ -193,8 +231,9 @@ def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, air
     with reserve("px4") as held:                    # an instance no other run on this machine uses
         n = held.instance
         with _Px4Run(build, None, n, {"PX4_SIMULATOR": "sihsim", "PX4_SYS_AUTOSTART": PX4_SIH_AUTOSTART,
-                                      "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
-            rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log)))
+                                      "PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}) as px4:
+            share = CpuShare({"px4": px4.pid}, PX4_STEP_US)
+            rows.append(Row("PX4", "built-in SIH", None, *_measure(url, window_s, log, share)))
         log(f"PX4 lockstep with a partner without physics (the round trip alone; quad_x, instance {n})")
         floor = _floor_speed("mavlink_bridge.px4_bench", 4560 + n,
                              _Px4Run(build, "quad_x", n, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}), url,
@@ -203,8 +242,9 @@ def bench_px4(build_dir, speed_factor: float = 50.0, window_s: float = 10.0, air
         for airframe in airframes:
             log(f"PX4 lockstep with sitl run --fast {airframe} (instance {n})")
             with SimDaemon(airframe, "px4", n, extra_args=["--fast"]) as daemon:
-                with _Px4Run(build, airframe, n, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}):
-                    idle, hover = _measure(url, window_s, log)
+                with _Px4Run(build, airframe, n, {"PX4_SIM_SPEED_FACTOR": f"{speed_factor:g}"}) as px4:
+                    share = CpuShare({"px4": px4.pid, "daemon": daemon.pid}, PX4_STEP_US)
+                    idle, hover = _measure(url, window_s, log, share)
                 daemon._process.stop()
                 rows.append(Row("PX4", f"sitl run {airframe}", None, idle, hover, *_daemon_figures(daemon)))
     return rows

@@ -138,6 +138,11 @@ class _Managed:
     def output(self) -> list[str]:
         return list(self._process.lines) if getattr(self, "_process", None) else []
 
+    @property
+    def pid(self) -> int:
+        """The process id while it is entered."""
+        return self._process.proc.pid
+
     def wait(self, timeout_s: float) -> int:
         """Its exit code once it has ended by itself (a scripted flight); TimeoutError after timeout_s."""
         try:
