@@ -29,6 +29,7 @@ PX4_MODES = {"POSCTL": (3, 0), "OFFBOARD": (6, 0), "HOLD": (4, 3), "MISSION": (4
              "LAND": (4, 6), "TAKEOFF": (4, 2)}
 EARTH_RADIUS_M = 6371000.0
 HEARTBEAT_INTERVAL_S = 0.2          # our GCS heartbeat (see _send_heartbeat_if_due)
+PARAM_RESEND_S = 1.0                # set_param sends its PARAM_SET again after this long without an answer
 
 
 class AutopilotError(RuntimeError):
@@ -72,6 +73,7 @@ class AutopilotClient:
         self.home: tuple[float, float, float] | None = None     # lat deg, lon deg, alt m AMSL
         self.statustext: list[str] = []
         self.last: dict[str, object] = {}
+        self.params: dict[str, float] = {}  # every PARAM_VALUE received: name -> value
         self.reached: list[int] = []        # MISSION_ITEM_REACHED seq, in order
         self.trace: list[Position] = []     # every position estimate received, for path errors
         for msg_id, rate_hz in ((MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10), (MAV.MAVLINK_MSG_ID_SYS_STATUS, 2),
@@ -123,6 +125,8 @@ class AutopilotClient:
             self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "MISSION_ITEM_REACHED":
             self.reached.append(msg.seq)
+        elif kind == "PARAM_VALUE":
+            self.params[msg.param_id] = msg.param_value
         elif kind == "GLOBAL_POSITION_INT" and self.home is not None:
             self.trace.append(self.position())
 
@@ -155,11 +159,25 @@ class AutopilotClient:
             raise AutopilotError(f"no COMMAND_ACK for command {cmd}")
         return -1
 
-    def set_param(self, name: str, value: float) -> None:
-        self.conn.param_set_send(name, value)
-        self.wait_for(f"PARAM_VALUE {name}", lambda: (
-            "PARAM_VALUE" in self.last and self.last["PARAM_VALUE"].param_id == name
-            and abs(self.last["PARAM_VALUE"].param_value - value) < 1e-4 * max(1.0, abs(value))), 10)
+    def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
+        """PARAM_SET, sent again every PARAM_RESEND_S until a PARAM_VALUE of that parameter carries
+        the value. At 20-100x real time the link can drop either message, and a PARAM_VALUE of
+        another parameter can follow ours in the same read (self.params keeps each)."""
+        def confirmed() -> bool:
+            got = self.params.get(name)
+            return got is not None and abs(got - value) < 1e-4 * max(1.0, abs(value))
+
+        self.params.pop(name, None)
+        end = time.monotonic() + timeout_s
+        while not confirmed():
+            now = time.monotonic()
+            if now >= end:
+                raise AutopilotError(f"timed out after {timeout_s:g} s waiting for PARAM_VALUE {name}; "
+                                     f"last messages: {self.statustext[-5:]}")
+            self.conn.param_set_send(name, value)
+            resend = min(now + PARAM_RESEND_S, end)
+            while not confirmed() and time.monotonic() < resend:
+                self.pump(0.1)
 
     def _custom_mode(self, name: str) -> int:
         if self.is_px4:
