@@ -29,6 +29,8 @@ PX4_MODES = {"POSCTL": (3, 0), "OFFBOARD": (6, 0), "HOLD": (4, 3), "MISSION": (4
              "LAND": (4, 6), "TAKEOFF": (4, 2)}
 EARTH_RADIUS_M = 6371000.0
 HEARTBEAT_INTERVAL_S = 0.2          # our GCS heartbeat (see _send_heartbeat_if_due)
+CLIMB_WITHOUT_ACK_S = 15.0          # takeoff: how long a vehicle whose ACK was lost may take to start climbing
+NO_ACK = -1                         # command(check=False) when no COMMAND_ACK came
 PARAM_RESEND_S = 1.0                # set_param sends its PARAM_SET again after this long without an answer
 
 
@@ -157,7 +159,7 @@ class AutopilotClient:
                 return msg.result
         if check:
             raise AutopilotError(f"no COMMAND_ACK for command {cmd}")
-        return -1
+        return NO_ACK
 
     def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
         """PARAM_SET, sent again every PARAM_RESEND_S until a PARAM_VALUE of that parameter carries
@@ -268,12 +270,21 @@ class AutopilotClient:
 
     # --- flying ----------------------------------------------------------------------------------
     def takeoff(self, altitude_m: float, timeout_s: float = 60.0) -> None:
-        """Arm first. ArduPilot: GUIDED + NAV_TAKEOFF (relative alt); PX4: NAV_TAKEOFF (AMSL)."""
+        """Arm first. ArduPilot: GUIDED + NAV_TAKEOFF (relative alt); PX4: NAV_TAKEOFF (AMSL). A
+        refusal raises. An ACK that never came (at 20-100x real time PX4's ground-station link drops
+        messages) does not, if the vehicle climbs within CLIMB_WITHOUT_ACK_S all the same."""
         if self.is_px4:
-            self.command(MAV.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, math.nan, math.nan, math.nan, self.home[2] + altitude_m)
+            result = self.command(MAV.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, math.nan, math.nan, math.nan,
+                                  self.home[2] + altitude_m, check=False)
         else:
             self.set_mode("GUIDED")
-            self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m)
+            result = self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m, check=False)
+        if result == NO_ACK:
+            start = self._altitude()
+            self.wait_for("a climb after NAV_TAKEOFF, whose COMMAND_ACK never came",
+                          lambda: self._altitude() > start + 0.3, CLIMB_WITHOUT_ACK_S)
+        elif result not in (MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_IN_PROGRESS):
+            raise AutopilotError(f"take-off refused with result {result}; last messages: {self.statustext[-5:]}")
         self.wait_for(f"take-off to {altitude_m:g} m", lambda: self._altitude() > altitude_m - 0.5, timeout_s)
 
     def _altitude(self) -> float:
