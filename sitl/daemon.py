@@ -27,6 +27,7 @@ if __name__ == "__main__":
         _signal.signal(_sig, lambda signum, frame: _os._exit(128 + signum))
 
 import argparse
+import faulthandler
 import os
 import signal
 import sys
@@ -297,6 +298,11 @@ def run_command(args: argparse.Namespace) -> int:
     wait, pacing sleep."""
     stop = threading.Event()
     opened: dict = {}
+    # `kill -USR1 PID` prints every thread's stack to stderr and the daemon runs on: where a hung
+    # daemon is (tests/test_stop_signals.py sends it before a kill); the process's own stderr, as
+    # sys.stderr may be replaced by one without a file descriptor (run_command called in-process)
+    if sys.__stderr__ is not None:
+        faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
 
     def on_stop(signum):
         if "link" not in opened:

@@ -44,9 +44,12 @@ class Daemon(ProcessOutput):
         try:
             rest, _ = self.proc.communicate(timeout=30)
         except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGUSR1)       # every thread's stack (sitl.daemon.run_command)
+            time.sleep(2.0)
             self.proc.kill()
             rest, _ = self.proc.communicate()
-            pytest.fail(f"{state}: still running 30 s after {signal.Signals(sig).name}")
+            pytest.fail(f"{state}: still running 30 s after {signal.Signals(sig).name}; its output and "
+                        f"stacks:\n{(self.out + rest).decode(errors='replace')}")
         latency = time.monotonic() - sent
         self.out += rest
         text = self.out.decode(errors="replace")
@@ -107,6 +110,15 @@ def test_a_stop_in_the_lockstep_wait_for_a_silent_px4(start_daemon):
     with socket.create_connection(("127.0.0.1", d.port)):     # connects, never answers a sensor frame
         time.sleep(1.0)
         d.stop(signal.SIGTERM, "lockstep wait")
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_daemon_serves_on(start_daemon):
+    d = start_daemon("--fast")
+    d.read_until(b"listening on")
+    d.proc.send_signal(signal.SIGUSR1)
+    d.read_until(b"in run_command")          # faulthandler's dump: the main thread serves (sitl.daemon)
+    assert d.proc.poll() is None
+    d.stop(signal.SIGTERM, "after a stack dump")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
