@@ -129,8 +129,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "drive_efficiency": Key("float", required=False, low=0.05, high=1.0,
                                 doc="first_order: shaft power / battery power of one motor and ESC"),
         # averaged / switching (propulsion.py): numerical sub-steps of the electrical plant
-        "electrical_substep_s": Key("float", required=False, low=1e-7, high=1e-3, default=2e-5,
-                                    doc="switching: longest sub-step while a commutation is in progress"),
+        "electrical_substep_s": Key("float", required=False, low=1e-7, high=1e-3, default=1e-3,
+                                    doc="switching: longest sub-step (exact between events for the speed "
+                                        "held over a sub-step; shorter only shortens that hold)"),
         "averaged_substep_s": Key("float", required=False, low=1e-6, high=1e-2, default=1e-3,
                                   doc="averaged: sub-step of the sector-averaged motors and battery"),
     },

@@ -60,16 +60,6 @@ def back_emf_shapes(theta_e, f):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def back_emf_shapes_one(theta_e, phase):
-    """f of one phase (0 = a, 1 = b, 2 = c), eq. 26-28."""
-    if phase == 0:
-        return trapezoid(theta_e)
-    if phase == 1:
-        return trapezoid(theta_e - 2.0 * THIRD_PI)
-    return trapezoid(theta_e + 2.0 * THIRD_PI)
-
-
-@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
 def torque(k_e, f, i):
     """Electromagnetic torque M_e = k_i (f_a i_a + f_b i_b + f_c i_c), eq. 29, k_i = k_e."""
     return k_e * (f[0] * i[0] + f[1] * i[1] + f[2] * i[2])

@@ -18,13 +18,13 @@ Levels (``LEVELS``), all sharing the propeller load and the battery (battery.py)
   2 L_ph di/dt = d V_dd - 2 k_e w - 2 R_ph i. Sector means give M_e = 2 k_e i_T, the copper loss and
   i_dc from the power balance. The windings' L/R is taken as settled within a sub-step; the bus
   voltage is set linearly implicitly (the sub-step may be longer than L/R). Agrees with
-  ``switching`` within 0.2 % rpm, 0.5 % current in steady state; a plain DC equivalent that
+  ``switching`` within 1e-4 rpm, 0.3 % current in steady state; a plain DC equivalent that
   ignored the commutation would be 4-7 % fast at full throttle.
 - ``switching``: three phase currents, the rotor's electrical angle, the commutation table and
   the diodes of the open leg resolved (bldc_motor.py, inverter.py, esc.py). Sub-steps end exactly
-  at every commutation and diode turn-off, and are at most ``electrical_substep_s`` while a
-  commutation is in progress; between them the exact line solution runs to the next event. The
-  bus voltage is held over ``BUS_INTERVAL_S``. PWM is averaged over its period; its ripple
+  at every commutation, diode turn-off and (timing advance, desync) back-EMF corner; between them
+  the back-EMFs are linear in time and the exact exponential-plus-ramp solution runs to the next
+  event (``electrical_substep_s`` only caps them). The bus voltage is held over ``BUS_INTERVAL_S``. PWM is averaged over its period; its ripple
   current enters as a loss drawn from the bus (bldc_motor.pwm_ripple_loss, also at ``averaged``).
 
 Drive faults (set_drive_fault; columns OPEN_PHASE, DESYNC of drive_params): one open phase
@@ -58,8 +58,8 @@ from numba import njit
 
 from . import battery
 from .battery import S_CHARGE, S_CURRENT, S_SOC, S_URC, S_VOLTAGE
-from .bldc_motor import (back_emf_shapes, back_emf_shapes_one, exponential_current, mean_current, pwm_ripple_loss,
-                         ripple_coefficient, shaft_speed_step, square_integral, torque)
+from .bldc_motor import (back_emf_shapes, exponential_current, mean_current, pwm_ripple_loss, ripple_coefficient,
+                         shaft_speed_step, square_integral, torque)
 from .esc import CURVE_POINTS, duty_curve, duty_to_throttle, ramp, sector, throttle_to_duty
 from .inverter import ALL_KNOWN, NO_PATH, commutation, dc_current, leg_voltages
 
@@ -715,29 +715,91 @@ def _track_sync(ds, p, w_e):
     return False
 
 
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _ramp_square_integral(p0, q, c, tau, h, ex):
+    """Integral over [0, h] of y^2 for y(t) = p0 + q t + c exp(-t / tau) (_ramp_solution; ex =
+    exp(-h / tau)): the copper loss of a phase whose driving voltage is linear in time."""
+    return (p0 * p0 * h + p0 * q * h * h + q * q * h * h * h / 3.0
+            + 2.0 * c * (p0 * tau * (1.0 - ex) + q * tau * (tau - (h + tau) * ex)) + c * c * 0.5 * tau * (1.0 - ex * ex))
+
+
+@njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
+def _first_zero(i0, p0, q, c, tau, inv_tau, h):
+    """The first time in (0, h] at which y(t) = p0 + q t + c exp(-t / tau), y(0) = i0 != 0, is zero
+    (a diode's current ends), or h + 1 if it keeps its sign over [0, h].
+
+    y mirrored to start positive has y'' = c exp(-t / tau) / tau^2 of one sign. Convex (c >= 0):
+    its least value on [0, h] is at h or at its minimum, t = tau ln(c / (q tau)); if that is not
+    above zero, y falls through a single zero before it. Concave: y > 0 on [0, h] unless
+    y(h) <= 0, and then it has a single zero in [0, h]. Either zero is found by Halley's method
+    (Newton's where Halley's would turn back) kept within the bracket, from t = 0 (convex: Newton's
+    iterates climb monotonically) or t = h (concave: they descend monotonically)."""
+    s = 1.0 if i0 > 0.0 else -1.0
+    p0, q, c = s * p0, s * q, s * c
+    if c >= 0.0:
+        t_low = h
+        if q > 0.0 and c * inv_tau > q:
+            t_low = min(tau * math.log(c * inv_tau / q), h)
+        if p0 + q * t_low + c * math.exp(-t_low * inv_tau) > 0.0:
+            return h + 1.0
+        t, t_max = 0.0, t_low
+    else:
+        if p0 + q * h + c * math.exp(-h * inv_tau) > 0.0:
+            return h + 1.0
+        t, t_max = h, h
+    ex = math.exp(-t * inv_tau)
+    for _ in range(40):
+        y = p0 + q * t + c * ex
+        dy = q - c * inv_tau * ex
+        if dy == 0.0:
+            break
+        # Halley's step (y'' = c exp(-t / tau) / tau^2 comes free, cubic convergence) where it keeps
+        # Newton's direction, else Newton's
+        d2y = c * inv_tau * inv_tau * ex
+        den = dy * dy - 0.5 * y * d2y
+        step = y * dy / den if den * dy * dy > 0.0 and den > 0.25 * dy * dy else y / dy
+        t_new = min(max(t - step, 0.0), t_max)
+        ex = _decay_to(t_new, t, ex, inv_tau)
+        done = abs(t_new - t) <= 1e-15 + 1e-12 * t_new
+        t = t_new
+        if done:
+            break
+    return t
+
+
 @njit(cache=True, _nrt=False, error_model="numpy")
-def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_avg, u_x, v, up):
+def _switching_interval(ds, throttle, load_coef, span, v_dd, p, work):
     """One rotor over one bus interval of length span at bus voltage v_dd; returns its DC charge (A s).
 
-    Sub-steps end at every commutation and at every diode turn-off (located exactly). While a
-    diode carries an outgoing current (the commutation), they are at most electrical_substep_s,
-    the outgoing back-EMF being on its ramp. Between commutations two phases conduct on the
-    flat tops of their back-EMFs, so the exponential line solution is exact up to the next event
-    (with timing advance the tops are not aligned with the sectors: electrical_substep_s again);
-    the open leg's terminal is checked against the rails at both ends of the step.
+    Sub-steps end at every commutation, at every diode turn-off and at every corner of the back-EMF
+    trapezoid (multiples of pi/3 of the rotor's angle: the sector boundaries themselves unless timing
+    advance or desync moves the commutations). Each phase's back-EMF is then linear in time over a
+    sub-step (the speed is held over it), so the voltage driving each phase is linear
+    in time too, and the exponential-plus-ramp solution (_ramp_solution) is exact up to the next
+    event: a diode's turn-off is its current's first zero (_first_zero), and the torque is the
+    back-EMFs' power k_e w sum f_x i_x integrated exactly. The open leg's terminal (v_n + e_o,
+    linear in time) is checked against the rails over the sub-step. electrical_substep_s (H_SWITCH)
+    caps the sub-steps, which shortens only the speed hold.
 
     Faults: an open phase (OPEN_PHASE = 1, 2, 3 for a, b, c) is a leg held open whose current is
     zero (inverter.leg_voltages with cut). ESC desync (DESYNC = 1): when it sets in, the ESC's
     estimate of the electrical angle jumps DESYNC_LEAD_RAD ahead of the rotor and from then on
     advances at DESYNC_RATE_FACTOR times the electrical speed at that moment, whatever the rotor
     does: the ESC commutates from its estimate, the back-EMF follows the rotor. Cleared, the ESC
-    finds the rotor again (the ideal angle sensor). With either fault the sub-steps are at most
-    electrical_substep_s (back-EMF ramps and sectors no longer line up).
+    finds the rotor again (the ideal angle sensor).
+
+    work: scratch [12, 3], rows f (back-EMF shape at the sub-step's start), its slope per second,
+    e, de/dt, phase currents at the start and end, their integrals and the integrals of t i over
+    the sub-step, the driving voltage and its slope, leg voltages, upper-device conduction.
     """
+    f, f_slope, e, e_slope, i, i1, i_int, t_int, u0, u1, v, up = (work[0], work[1], work[2], work[3], work[4],
+                                                                  work[5], work[6], work[7], work[8], work[9],
+                                                                  work[10], work[11])
     r_ph = p[R_PH]
     tau = p[L_PH] / r_ph
+    inv_tau = 1.0 / tau
     pp = p[POLE_PAIRS]
-    h_fine = p[H_SWITCH]
+    h_cap = p[H_SWITCH]
     t = 0.0
     charge = 0.0
     half = 0.5 * v_dd
@@ -750,7 +812,9 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
         ds[IA + (cut + 1) % 3] = line
         ds[IA + (cut + 2) % 3] = -line
     lost = _track_sync(ds, p, pp * ds[W])
-    fine = cut >= 0 or lost or p[ADVANCE] != 0.0
+    # with timing advance or a desynchronised ESC the back-EMF's corners (multiples of pi/3 of the
+    # rotor's angle) fall inside the commutation sectors: they end sub-steps too
+    corners_apart = lost or p[ADVANCE] != 0.0
     while span - t > 1e-12:
         h = span - t
         w = ds[W]
@@ -765,64 +829,71 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
         at_commutation = rate * h >= rest
         if at_commutation:
             h = rest / rate
-        commutating = False
+        at_corner = False
+        rest_emf = 0.0
+        if corners_apart:
+            rest_emf = sector(ds[THETA], 0.0)[1]
+            if w_e * h >= rest_emf:
+                h = rest_emf / w_e
+                at_commutation = rate * h >= rest
+                at_corner = True
+        if h > h_cap:
+            h = h_cap
+            at_commutation = at_corner = False
         for j in range(3):
             i[j] = ds[IA + j]
-            if i[j] != 0.0 and not (on and (j == high or j == low)):
-                commutating = True
-        if (commutating or fine) and h > h_fine:
-            h = h_fine
-            at_commutation = False
         duty = ramp(ds[DUTY], target, p[SLEW], h) if on else 0.0
         ds[DUTY] = duty
-        back_emf_shapes(ds[THETA] + 0.5 * w_e * h, f)
+        # the back-EMFs over the sub-step, linear in time: e = k_e w (f + f_slope t)
+        back_emf_shapes(ds[THETA] + w_e * h, f_slope)
+        back_emf_shapes(ds[THETA], f)
+        ke_w = p[KE] * w
         for j in range(3):
-            e[j] = p[KE] * w * f[j]
+            f_slope[j] = (f_slope[j] - f[j]) / h
+            e[j] = ke_w * f[j]
+            e_slope[j] = ke_w * f_slope[j]
         mode = leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut)
-        # driving voltage of each phase (ALL_KNOWN) or of the line x-y (one leg open), held over h
+        # the voltage driving each phase (ALL_KNOWN) or the line x-y (one leg open), u0 + u1 t
         r_eff = r_ph
         x, y, o = 0, 1, 2
         if mode == ALL_KNOWN:
             v_n = (v[0] + v[1] + v[2] - e[0] - e[1] - e[2]) / 3.0
+            v_n_slope = -(e_slope[0] + e_slope[1] + e_slope[2]) / 3.0
             for j in range(3):
-                u_x[j] = v[j] - v_n - e[j]
+                u0[j] = v[j] - v_n - e[j]
+                u1[j] = -v_n_slope - e_slope[j]
         elif mode != NO_PATH:
             o = mode
             x = (o + 1) % 3
             y = (o + 2) % 3
             r_eff = 2.0 * r_ph
-            u_x[x] = v[x] - v[y] - e[x] + e[y]
-            u_x[y] = -u_x[x]
-            u_x[o] = 0.0
-            # the open terminal v_n + e_o moves with e_o (linear in the angle within the step):
-            # stop where it would reach a rail, its diode then conducts
-            v_mid = 0.5 * (v[x] + v[y] - e[x] - e[y])
-            f0 = 0.0
-            f1 = 0.0
-            if o != cut and abs(v_mid) + p[KE] * w > half:   # otherwise no back-EMF value can reach a rail
-                f0 = back_emf_shapes_one(ds[THETA], o)
-                f1 = back_emf_shapes_one(ds[THETA] + w_e * h, o)
-            v_end = v_mid + p[KE] * w * f1
-            if abs(v_end) > half and f1 != f0:
-                v_start = v_mid + p[KE] * w * f0
-                rail = half if v_end > half else -half
-                frac = (rail - v_start) / (v_end - v_start)
-                if 0.0 < frac < 1.0:
-                    h = max(frac * h, 1e-9)
-                    at_commutation = False
-        # a diode stops conducting when its current reaches zero: end the sub-step there (exact
-        # for the exponential solution), so that its turn-off does not leak into the other phases
+            u0[x] = v[x] - v[y] - e[x] + e[y]
+            u1[x] = e_slope[y] - e_slope[x]
+            u0[y], u1[y], u0[o], u1[o] = -u0[x], -u1[x], 0.0, 0.0
+            if o != cut:
+                # the open terminal v_n + e_o: stop where it would reach a rail, its diode then conducts
+                v_start = 0.5 * (v[x] + v[y] - e[x] - e[y]) + e[o]
+                v_end = v_start + (e_slope[o] - 0.5 * (e_slope[x] + e_slope[y])) * h
+                if abs(v_end) > half and v_end != v_start:
+                    rail = half if v_end > half else -half
+                    frac = (rail - v_start) / (v_end - v_start)
+                    if 0.0 < frac < 1.0:
+                        h = max(frac * h, 1e-9)
+                        at_commutation = at_corner = False
+        inv_r = 1.0 / r_eff
+        # a diode stops conducting when its current reaches zero: end the sub-step there, so that its
+        # turn-off does not leak into the other phases
         ends = -1
         if mode != NO_PATH:
             for j in range(3):
                 driven = on and (j == high or j == low)
-                i_inf = u_x[j] / r_eff
-                if not driven and i[j] != 0.0 and i_inf * i[j] < 0.0:
-                    t_zero = tau * math.log((i[j] - i_inf) / (-i_inf))
+                if not driven and i[j] != 0.0 and (mode == ALL_KNOWN or j != o):
+                    p0, q, c = _ramp_solution(i[j], u0[j], u1[j], inv_r, tau)
+                    t_zero = _first_zero(i[j], p0, q, c, tau, inv_tau, h)
                     if t_zero < h:
                         h = t_zero
                         ends = j
-                        at_commutation = False
+                        at_commutation = at_corner = False
         if ends >= 0 and h < 1e-12:
             # the diode's current is already (numerically) zero: it turns off now, no time passes
             s = ds[IA] + ds[IB] + ds[IC] - ds[IA + ends]
@@ -831,25 +902,24 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
                 if j != ends:
                     ds[IA + j] = 0.0 if cut >= 0 else ds[IA + j] - 0.5 * s   # with a cut: no path left
             continue
-        a = math.exp(-h / tau)
+        a = math.exp(-h * inv_tau)
         sq = 0.0
         if mode == NO_PATH:
             for j in range(3):
                 i1[j] = 0.0
-                i_avg[j] = 0.0
+                i_int[j] = 0.0
+                t_int[j] = 0.0
         elif mode == ALL_KNOWN:
             for j in range(3):
-                i1[j] = exponential_current(i[j], u_x[j], r_ph, a)
-                i_avg[j] = mean_current(i[j], u_x[j], r_ph, a, tau, h)
-                sq += square_integral(i[j], u_x[j], r_ph, a, tau, h)
+                p0, q, c = _ramp_solution(i[j], u0[j], u1[j], inv_r, tau)
+                i1[j], i_int[j], t_int[j] = _ramp_response(p0, q, c, tau, h, a)
+                sq += _ramp_square_integral(p0, q, c, tau, h, a)
         else:
-            i1[x] = exponential_current(i[x], u_x[x], r_eff, a)
-            i1[y] = -i1[x]
-            i1[o] = 0.0
-            i_avg[x] = mean_current(i[x], u_x[x], r_eff, a, tau, h)
-            i_avg[y] = -i_avg[x]
-            i_avg[o] = 0.0
-            sq = 2.0 * square_integral(i[x], u_x[x], r_eff, a, tau, h)
+            p0, q, c = _ramp_solution(i[x], u0[x], u1[x], inv_r, tau)
+            i1[x], i_int[x], t_int[x] = _ramp_response(p0, q, c, tau, h, a)
+            i1[y], i_int[y], t_int[y] = -i1[x], -i_int[x], -t_int[x]
+            i1[o], i_int[o], t_int[o] = 0.0, 0.0, 0.0
+            sq = 2.0 * _ramp_square_integral(p0, q, c, tau, h, a)
         if ends >= 0:
             # the phases share the residual of rounding so that the currents still sum to zero
             s = i1[0] + i1[1] + i1[2] - i1[ends]
@@ -857,25 +927,27 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, f, e, i, i1, i_a
             for j in range(3):
                 if j != ends:
                     i1[j] = 0.0 if cut >= 0 else i1[j] - 0.5 * s   # with a cut phase no path is left
-        i_dc = dc_current(up, i_avg)
+        i_dc = dc_current(up, i_int) / h
         if on and mode != NO_PATH:
             ripple = pwm_ripple_loss(duty, v_dd, p[RIPPLE])
             i_dc += ripple / v_dd
             ds[E_COPPER] += ripple * h
         charge += i_dc * h
-        w1, m_fric, m_aero = shaft_speed_step(w, torque(p[KE], f, i_avg), load_coef, p[DAMPING], p[FRICTION],
-                                              p[INERTIA], h)
+        # eq. 29 over the sub-step: the mean of k_e sum f_x i_x, f linear in time
+        m_e = (torque(p[KE], f, i_int) + torque(p[KE], f_slope, t_int)) / h
+        w1, m_fric, m_aero = shaft_speed_step(w, m_e, load_coef, p[DAMPING], p[FRICTION], p[INERTIA], h)
         w_mid = 0.5 * (w + w1)
         for j in range(3):
             ds[IA + j] = i1[j]
         ds[W] = w1
         # the angle advances with the speed used to place the commutation (lands on it exactly)
         if lost:
-            theta = ds[THETA] + w_e * h
+            theta = ds[THETA] + (rest_emf if at_corner else w_e * h)
             est = ds[EST_THETA] + (rest if at_commutation else rate * h)
             ds[EST_THETA] = est - 2.0 * math.pi if est >= 2.0 * math.pi else est
         else:
-            theta = ds[THETA] + (rest if at_commutation else w_e * h)   # at most the next boundary
+            # at most the next boundary (a commutation or a corner: the same angle when they coincide)
+            theta = ds[THETA] + (rest if at_commutation else rest_emf if at_corner else w_e * h)
         ds[THETA] = theta - 2.0 * math.pi if theta >= 2.0 * math.pi else theta
         ds[E_COPPER] += r_ph * sq
         ds[E_FRICTION] += m_fric * w_mid * h
@@ -896,7 +968,7 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
     n = drive_state.shape[0]
     n_int = max(1, int(math.ceil(dt / BUS_INTERVAL_S - 1e-9)))
     span = dt / n_int
-    f, e, i, i1, i_avg, u_x, v, up = np.empty((8, 3))
+    work = np.empty((12, 3))
     rs = battery_params[battery.B_RS]
     for _ in range(n_int):
         e_oc = battery.open_circuit_voltage(battery_state[S_SOC], battery_params, table) - battery_state[S_URC]
@@ -908,8 +980,8 @@ def _switching(drive_state, battery_state, command, load_coef, dt, p, battery_pa
         v_dd = max((e_oc - rs * (battery_state[S_CURRENT] - slope * v_last)) / (1.0 + rs * slope), 0.0)
         total = 0.0
         for r in range(n):
-            q = _switching_interval(drive_state[r], command[r], load_coef[r], span, v_dd, p[r], f, e, i, i1,
-                                    i_avg, u_x, v, up) + p[r, QUIESCENT] * span
+            q = _switching_interval(drive_state[r], command[r], load_coef[r], span, v_dd, p[r], work) \
+                + p[r, QUIESCENT] * span
             drive_state[r, E_ESC] += v_dd * p[r, QUIESCENT] * span
             drive_state[r, E_DC] += v_dd * p[r, QUIESCENT] * span
             esc_charge[r] += q

@@ -19,28 +19,75 @@ def airframe(request):
 
 
 def test_switching_and_averaged_agree_in_steady_state(airframe):
+    """Two derivations of the commutation: switching resolves each sub-step exactly (the back-EMF
+    ramps included), averaged solves the periodic sector analytically (sector_average)."""
     v = 16.0 if airframe.name == "tricopter" else 14.8
     avg = run_thrust_stand(airframe, THROTTLES, voltage_v=v, fidelity="averaged")
     sw = run_thrust_stand(airframe, THROTTLES, voltage_v=v, fidelity="switching")
     for a, s in zip(avg, sw):
         assert a["rpm"] == pytest.approx(s["rpm"], rel=0.02)
         assert a["current_a"] == pytest.approx(s["current_a"], rel=0.05)
-        # far inside those bounds: the sector-averaged model carries the commutation
-        assert a["rpm"] == pytest.approx(s["rpm"], rel=0.003)
-        assert a["current_a"] == pytest.approx(s["current_a"], rel=0.015)
+        # far inside those bounds: the speeds to 1e-4, the currents to 0.6 % (the averaged level takes
+        # the commutation's copper loss with linear currents: its current is the less exact)
+        assert a["rpm"] == pytest.approx(s["rpm"], rel=1e-4)
+        assert a["current_a"] == pytest.approx(s["current_a"], rel=0.006)
 
 
-def test_switching_converges_when_its_substep_halves(airframe):
+@pytest.mark.parametrize("advance_deg", [0.0, 15.0])
+def test_switching_is_exact_between_events_so_a_shorter_substep_changes_nothing(airframe, advance_deg):
+    """Sub-steps end at commutations, diode turn-offs and (with timing advance) the back-EMF's
+    corners, and the solution between them is exact for the speed held over a sub-step: capping
+    them at 20 us (electrical_substep_s) only shortens that hold. With 15 deg of advance, sub-steps
+    of 20 us over which the back-EMF was taken linear (no corner events) moved the full-throttle rpm
+    by 0.35 % (quad_x_5inch), and halving them by another 0.1 %."""
     v = 16.0 if airframe.name == "tricopter" else 14.8
-    h = airframe.section("propulsion")["electrical_substep_s"]
     rpm = {}
-    for scale in (1.0, 0.5):
+    for cap in (None, 2e-5):
         data = _raw(airframe)
-        data["propulsion"]["electrical_substep_s"] = h * scale
-        fine = parse_airframe(data, airframe.path)
-        rpm[scale] = [r["rpm"] for r in run_thrust_stand(fine, [0.3, 1.0], voltage_v=v, fidelity="switching")]
-    assert np.allclose(rpm[1.0], rpm[0.5], rtol=5e-3)
-    assert np.allclose(rpm[1.0], rpm[0.5], rtol=2e-3)
+        data.setdefault("esc", {})["timing_advance_deg"] = advance_deg
+        if cap is not None:
+            data["propulsion"]["electrical_substep_s"] = cap
+        rpm[cap] = [r["rpm"] for r in run_thrust_stand(parse_airframe(data, airframe.path), [0.3, 1.0], voltage_v=v,
+                                                       fidelity="switching")]
+    # 2e-4: the thrust stand's own settling tolerance at the low throttle (SETTLE over its window)
+    assert np.allclose(rpm[None], rpm[2e-5], rtol=2e-4)
+
+
+def test_the_first_zero_of_a_diode_current_is_found_as_a_dense_scan_finds_it():
+    """propulsion._first_zero against a scan of y(t) = p0 + q t + c exp(-t / tau) on 20001 points
+    and brentq on the bracket, convex and concave, with zero, one or two zeros in [0, h]."""
+    from scipy.optimize import brentq
+    rng = np.random.default_rng(7)
+    tau, h = 4e-4, 1e-4
+    grid = np.linspace(0.0, h, 20001)
+    found = {"none": 0, "zero": 0}
+    for _ in range(400):
+        i0 = rng.choice([-1.0, 1.0]) * rng.uniform(0.1, 20.0)
+        p0, q = rng.normal(0.0, 30.0), rng.normal(0.0, 3e5)
+        c = i0 - p0
+
+        def y(t):
+            return p0 + q * t + c * np.exp(-t / tau)
+        t0 = P._first_zero(i0, p0, q, c, tau, 1.0 / tau, h)
+        crossed = np.nonzero(np.sign(y(grid)) != np.sign(i0))[0]
+        if crossed.size == 0:
+            assert t0 > h
+            found["none"] += 1
+            continue
+        k = crossed[0]
+        root = brentq(y, grid[k - 1], grid[k], xtol=1e-18)
+        assert t0 == pytest.approx(root, abs=1e-13)
+        found["zero"] += 1
+    assert min(found.values()) > 50
+
+
+def test_ramp_square_integral_is_the_integral_of_the_square():
+    from scipy.integrate import quad
+    tau, h = 4e-4, 3e-4
+    for p0, q, c in ((2.0, 0.0, -1.5), (-30.0, 2e5, 35.0), (5.0, -1e5, 0.0)):
+        ex = math.exp(-h / tau)
+        exact = quad(lambda t: (p0 + q * t + c * math.exp(-t / tau)) ** 2, 0.0, h, epsabs=0, epsrel=1e-13)[0]
+        assert P._ramp_square_integral(p0, q, c, tau, h, ex) == pytest.approx(exact, rel=1e-10)
 
 
 def _raw(airframe):
