@@ -724,9 +724,9 @@ def _ramp_square_integral(p0, q, c, tau, h, ex):
 
 
 @njit(cache=True, _nrt=False, error_model="numpy", forceinline=True)
-def _first_zero(i0, p0, q, c, tau, inv_tau, h):
+def _first_zero(i0, p0, q, c, tau, inv_tau, h, ex_h):
     """The first time in (0, h] at which y(t) = p0 + q t + c exp(-t / tau), y(0) = i0 != 0, is zero
-    (a diode's current ends), or h + 1 if it keeps its sign over [0, h].
+    (a diode's current ends), or h + 1 if it keeps its sign over [0, h]; ex_h = exp(-h / tau).
 
     y mirrored to start positive has y'' = c exp(-t / tau) / tau^2 of one sign. Convex (c >= 0):
     its least value on [0, h] is at h or at its minimum, t = tau ln(c / (q tau)); if that is not
@@ -737,17 +737,18 @@ def _first_zero(i0, p0, q, c, tau, inv_tau, h):
     s = 1.0 if i0 > 0.0 else -1.0
     p0, q, c = s * p0, s * q, s * c
     if c >= 0.0:
-        t_low = h
+        t_low, y_low = h, p0 + q * h + c * ex_h
         if q > 0.0 and c * inv_tau > q:
-            t_low = min(tau * math.log(c * inv_tau / q), h)
-        if p0 + q * t_low + c * math.exp(-t_low * inv_tau) > 0.0:
+            t_min = tau * math.log(c * inv_tau / q)
+            if t_min < h:
+                t_low, y_low = t_min, p0 + q * (t_min + tau)      # there exp(-t / tau) = q tau / c
+        if y_low > 0.0:
             return h + 1.0
-        t, t_max = 0.0, t_low
+        t, t_max, ex = 0.0, t_low, 1.0
     else:
-        if p0 + q * h + c * math.exp(-h * inv_tau) > 0.0:
+        if p0 + q * h + c * ex_h > 0.0:
             return h + 1.0
-        t, t_max = h, h
-    ex = math.exp(-t * inv_tau)
+        t, t_max, ex = h, h, ex_h
     for _ in range(40):
         y = p0 + q * t + c * ex
         dy = q - c * inv_tau * ex
@@ -848,8 +849,9 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, work):
         back_emf_shapes(ds[THETA] + w_e * h, f_slope)
         back_emf_shapes(ds[THETA], f)
         ke_w = p[KE] * w
+        inv_h = 1.0 / h
         for j in range(3):
-            f_slope[j] = (f_slope[j] - f[j]) / h
+            f_slope[j] = (f_slope[j] - f[j]) * inv_h
             e[j] = ke_w * f[j]
             e_slope[j] = ke_w * f_slope[j]
         mode = leg_voltages(on, high, low, duty, v_dd, i, e, v, up, cut)
@@ -884,14 +886,16 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, work):
         # a diode stops conducting when its current reaches zero: end the sub-step there, so that its
         # turn-off does not leak into the other phases
         ends = -1
+        a = math.exp(-h * inv_tau)
         if mode != NO_PATH:
             for j in range(3):
                 driven = on and (j == high or j == low)
                 if not driven and i[j] != 0.0 and (mode == ALL_KNOWN or j != o):
                     p0, q, c = _ramp_solution(i[j], u0[j], u1[j], inv_r, tau)
-                    t_zero = _first_zero(i[j], p0, q, c, tau, inv_tau, h)
+                    t_zero = _first_zero(i[j], p0, q, c, tau, inv_tau, h, a)
                     if t_zero < h:
                         h = t_zero
+                        a = math.exp(-h * inv_tau)
                         ends = j
                         at_commutation = at_corner = False
         if ends >= 0 and h < 1e-12:
@@ -902,7 +906,6 @@ def _switching_interval(ds, throttle, load_coef, span, v_dd, p, work):
                 if j != ends:
                     ds[IA + j] = 0.0 if cut >= 0 else ds[IA + j] - 0.5 * s   # with a cut: no path left
             continue
-        a = math.exp(-h * inv_tau)
         sq = 0.0
         if mode == NO_PATH:
             for j in range(3):

@@ -68,7 +68,7 @@ def test_the_first_zero_of_a_diode_current_is_found_as_a_dense_scan_finds_it():
 
         def y(t):
             return p0 + q * t + c * np.exp(-t / tau)
-        t0 = P._first_zero(i0, p0, q, c, tau, 1.0 / tau, h)
+        t0 = P._first_zero(i0, p0, q, c, tau, 1.0 / tau, h, math.exp(-h / tau))
         crossed = np.nonzero(np.sign(y(grid)) != np.sign(i0))[0]
         if crossed.size == 0:
             assert t0 > h
