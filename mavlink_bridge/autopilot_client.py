@@ -272,7 +272,9 @@ class AutopilotClient:
     def takeoff(self, altitude_m: float, timeout_s: float = 60.0) -> None:
         """Arm first. ArduPilot: GUIDED + NAV_TAKEOFF (relative alt); PX4: NAV_TAKEOFF (AMSL). A
         refusal raises. An ACK that never came (at 20-100x real time PX4's ground-station link drops
-        messages) does not, if the vehicle climbs within CLIMB_WITHOUT_ACK_S all the same."""
+        messages) does not, if the vehicle climbs within CLIMB_WITHOUT_ACK_S all the same: judged
+        from the altitude before the command, as at 20x the climb is over before the ACK's wait."""
+        start = self._altitude()
         if self.is_px4:
             result = self.command(MAV.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, math.nan, math.nan, math.nan,
                                   self.home[2] + altitude_m, check=False)
@@ -280,7 +282,6 @@ class AutopilotClient:
             self.set_mode("GUIDED")
             result = self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m, check=False)
         if result == NO_ACK:
-            start = self._altitude()
             self.wait_for("a climb after NAV_TAKEOFF, whose COMMAND_ACK never came",
                           lambda: self._altitude() > start + 0.3, CLIMB_WITHOUT_ACK_S)
         elif result not in (MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_IN_PROGRESS):
