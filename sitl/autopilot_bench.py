@@ -10,7 +10,9 @@ station, ``mavlink_bridge.autopilot_client``):
 - ArduCopter: ``--model quad --speedup S`` against ``--model JSON --speedup S`` with ``sitl run``,
   at every SIM_RATE_HZ asked for, the same rate on both sides.
 - Both: the autopilot idle against a partner without physics (``--null-simulator`` of
-  ardupilot_bench and px4_bench), the most any simulator in another process reaches over that link.
+  ardupilot_bench and px4_bench): the link's round trip with a lean Python partner. It is not a
+  ceiling: ``sitl run``'s compiled exchange costs less a step and beat it beside ArduCopter on one
+  CPU (docs/performance.md, session 12); the ceiling is the autopilot's own CPU a step.
 
 Speed = autopilot boot time advanced (``GLOBAL_POSITION_INT.time_boot_ms``, sim time on both stacks)
 over the wall time of a window of ``window_s``. The daemon's CPU per step is its own stop line
@@ -199,8 +201,8 @@ def bench_arducopter(binary, rates=(1200,), speedup: float = 100.0, window_s: fl
 def _floor_speed(partner_module: str, port: int, autopilot, url: str, window_s: float, log,
                  cpu: int | None = None) -> float:
     """The autopilot's idle speed against a partner without physics (``python -m partner_module
-    --null-simulator port``: ardupilot_bench's or px4_bench's): what any simulator on the other end of
-    its link can reach at most on this machine (it cannot take off: no hover). ``autopilot`` is the
+    --null-simulator port``: ardupilot_bench's or px4_bench's): the link's round trip with next to no
+    simulator behind it (it cannot take off: no hover). ``autopilot`` is the
     context manager that runs the autopilot."""
     partner = subprocess.Popen([sys.executable, "-m", partner_module, "--null-simulator", str(port)], cwd=PROJECT,
                                preexec_fn=None if cpu is None else lambda: on_cpu(cpu))
